@@ -1,0 +1,113 @@
+"""Dynamic simulator state and the solver configuration.
+
+The state is a frozen pytree with an explicit leading env axis on every field. Mass is not
+mutated on grasp: a held particle is kinematic because ``held`` names it, so releasing it
+restores its mass by construction (the reference's "held particle left frozen" bug cannot
+happen).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class SimState:
+    """particle_q:  [E, N, 3] positions (m)
+    particle_qd:    [E, N, 3] velocities (m/s)
+    inv_mass:       [E, N] inverse mass (1/kg); 0 pins a particle (e.g. under the pin box)
+    picker_q:       [E, P, 3] picker sphere centres (m)
+    held:           [E, P] int32 index of the particle each picker holds, -1 for none
+    """
+
+    particle_q: jnp.ndarray
+    particle_qd: jnp.ndarray
+    inv_mass: jnp.ndarray
+    picker_q: jnp.ndarray
+    held: jnp.ndarray
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.particle_q.shape[0])
+
+    @property
+    def num_pickers(self) -> int:
+        return int(self.picker_q.shape[1])
+
+
+def make_state(particle_q, picker_q, inv_mass=1.0, particle_qd=None) -> SimState:
+    """A state at rest with nothing held. ``inv_mass`` may be a scalar or [E, N]."""
+    q = jnp.asarray(particle_q, jnp.float32)
+    if q.ndim != 3 or q.shape[-1] != 3:
+        raise ValueError(f"particle_q must have shape [E, N, 3], got {q.shape}")
+    pk = jnp.asarray(picker_q, jnp.float32)
+    if pk.ndim != 3 or pk.shape[0] != q.shape[0] or pk.shape[-1] != 3:
+        raise ValueError(f"picker_q must have shape [E={q.shape[0]}, P, 3], got {pk.shape}")
+    w = jnp.broadcast_to(jnp.asarray(inv_mass, jnp.float32), q.shape[:2])
+    qd = jnp.zeros_like(q) if particle_qd is None else jnp.asarray(particle_qd, jnp.float32)
+    held = jnp.full(pk.shape[:2], -1, jnp.int32)
+    return SimState(particle_q=q, particle_qd=qd, inv_mass=w, picker_q=pk, held=held)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Solver settings. Static (hashable): they set loop counts, so a change recompiles.
+
+    dt:               simulator step (s); the reference's pyflex.step() is 0.01 s
+    steps_per_action: simulator steps per env step (reference action_repeat = 8)
+    substeps:         substeps per simulator step (reference cloth 4, rope 2)
+    iterations:       Jacobi constraint passes per substep (reference cloth 30, rope 4)
+    relaxation:       FleX 'local' relaxation factor: each particle moves by the mean of its
+                      constraint corrections times this factor
+    gravity:          (m/s^2) along -y
+    damping:          viscous damping (1/s), v *= max(0, 1 - damping dt) each substep
+    friction:         Coulomb coefficient for the ground and boxes
+    max_speed:        particle speed clamp (m/s), keeps random-action rollouts finite
+    sleep_speed:      FleX sleepThreshold: slower particles keep their position (m/s)
+    picker_speed:     picker displacement per simulator step at |action| = 1 (m)
+    self_collision:   cloth self-collision on/off
+    self_neighbours:  candidates per particle in the self-collision list
+    self_margin:      extra search radius over self_radius when building that list (m);
+                      the list is rebuilt every simulator step, so the margin covers the
+                      relative motion within one step
+    """
+
+    dt: float = 0.01
+    steps_per_action: int = 8
+    substeps: int = 4
+    iterations: int = 30
+    relaxation: float = 1.0
+    gravity: float = 9.8
+    damping: float = 1.0
+    friction: float = 0.75
+    max_speed: float = 10.0
+    sleep_speed: float = 0.02
+    picker_speed: float = 0.01
+    self_collision: bool = True
+    self_neighbours: int = 8
+    self_margin: float = 0.01
+
+    def __post_init__(self):
+        for name in ("steps_per_action", "substeps", "iterations", "self_neighbours"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("dt", "max_speed", "picker_speed"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
+
+    @property
+    def substep_dt(self) -> float:
+        return self.dt / self.substeps
+
+
+CLOTH_CONFIG = SimConfig()
+ROPE_CONFIG = SimConfig(substeps=2, iterations=4, damping=0.0, friction=1.0, sleep_speed=0.0,
+                        self_collision=False)
+
+
+def state_to_numpy(state: SimState) -> dict[str, np.ndarray]:
+    return {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)}

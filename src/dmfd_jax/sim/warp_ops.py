@@ -1,0 +1,115 @@
+"""One env step of the Warp solver as a single jit-able JAX op.
+
+All launches of an env step (8 simulator steps x substeps x iterations, ~100-1000 kernels)
+run inside one ``jax_callable``: on a GPU Warp captures them once as a CUDA graph and replays
+it, so the step costs one custom call. Scratch buffers (substep start positions, the Jacobi
+ping-pong partner, the self-collision list) are declared as extra outputs so JAX owns all
+memory and nothing is allocated during capture.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import warp as wp
+
+from .. import warp_bridge
+from . import kernels as K
+from .model import Model
+from .state import SimConfig, SimState
+
+_A2F = wp.array2d(dtype=float)
+_A1F = wp.array(dtype=float)
+_A2V = wp.array2d(dtype=wp.vec3)
+_A1V = wp.array(dtype=wp.vec3)
+_A2I = wp.array2d(dtype=wp.int32)
+_A3I = wp.array3d(dtype=wp.int32)
+_A3F = wp.array3d(dtype=float)
+
+
+@functools.lru_cache(maxsize=64)
+def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
+    dt = cfg.substep_dt
+    gdt = cfg.gravity * dt
+    damp = max(0.0, 1.0 - cfg.damping * dt)
+    use_self = 1 if cfg.self_collision else 0
+
+    def env_step(
+        rest: _A2F, stiffness: _A2F, contact_radius: _A1F, self_radius: _A1F,
+        box_center: _A2V, box_half: _A2V, picker_radius: _A1F, pick_distance: _A1F,
+        picker_low: _A1V, picker_high: _A1V,
+        q_in: _A2V, qd_in: _A2V, inv_mass: _A2F, picker_in: _A2V, held_in: _A2I,
+        action: wp.array2d(dtype=wp.vec4),
+        q: _A2V, qd: _A2V, picker_q: _A2V, held: _A2I,
+        x0: _A2V, xa: _A2V, cand: _A3I, cand_d: _A3F,
+    ):
+        num_envs, n = q_in.shape[0], q_in.shape[1]
+        dims = (num_envs, n)
+        wp.copy(q, q_in)
+        wp.copy(qd, qd_in)
+        wp.copy(picker_q, picker_in)
+        wp.copy(held, held_in)
+        if not use_self:
+            cand.fill_(-1)
+        for _ in range(cfg.steps_per_action):
+            # PICKERS
+            wp.launch(K.picker_kernel, dim=num_envs,
+                      inputs=[action, pick_distance, picker_low, picker_high, cfg.picker_speed],
+                      outputs=[q, picker_q, held])
+            # SELF-COLLISION LIST (once per simulator step)
+            if use_self:
+                wp.launch(K.candidates_kernel, dim=dims,
+                          inputs=[q, self_radius, cfg.self_margin, nx], outputs=[cand, cand_d])
+            for _ in range(cfg.substeps):
+                # PREDICT
+                wp.launch(K.predict_kernel, dim=dims,
+                          inputs=[inv_mass, held, qd, gdt, damp, dt], outputs=[x0, q])
+                # SOLVE (Jacobi ping-pong between q and xa)
+                src, dst = q, xa
+                for _ in range(cfg.iterations):
+                    wp.launch(K.solve_kernel, dim=dims,
+                              inputs=[src, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                      nx, ny, cfg.relaxation, contact_radius, box_center, box_half,
+                                      picker_q, picker_radius],
+                              outputs=[dst])
+                    src, dst = dst, src
+                # FINALIZE (reads src, writes q and qd element-wise: in place is safe)
+                wp.launch(K.finalize_kernel, dim=dims,
+                          inputs=[x0, src, inv_mass, held, contact_radius, box_center, box_half,
+                                  gdt, damp, dt, cfg.friction, cfg.sleep_speed, cfg.max_speed],
+                          outputs=[q, qd])
+
+    return warp_bridge.callable_(env_step, num_outputs=8, graph_mode=graph_mode)
+
+
+def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
+             graph_mode: str | None = None) -> SimState:
+    """``cfg.steps_per_action`` simulator steps with one sanitised action [E, P, 4]."""
+    e, n, _ = state.particle_q.shape
+    p = state.picker_q.shape[1]
+    k = cfg.self_neighbours if cfg.self_collision else 1
+    fn = _step_callable(cfg, model.nx, model.ny, graph_mode or warp_bridge.default_graph_mode())
+    dims = {"q": (e, n), "qd": (e, n), "picker_q": (e, p), "held": (e, p),
+            "x0": (e, n), "xa": (e, n), "cand": (e, n, k), "cand_d": (e, n, k)}
+    out = fn(
+        model.rest, model.stiffness, model.contact_radius, model.self_radius,
+        model.box_center, model.box_half, model.picker_radius, model.pick_distance,
+        model.picker_low, model.picker_high,
+        state.particle_q, state.particle_qd, state.inv_mass, state.picker_q, state.held,
+        action.astype(jnp.float32),
+        output_dims=dims,
+    )
+    q, qd, picker_q, held = out[:4]
+    return state.replace(particle_q=q, particle_qd=qd, picker_q=picker_q, held=held)
+
+
+def is_available() -> bool:
+    try:
+        warp_bridge.init()
+        return True
+    except Exception:  # pragma: no cover - only on broken installs
+        return False
+
+
+__all__ = ["env_step", "is_available"]
