@@ -19,6 +19,11 @@ from collections.abc import Callable
 
 import warp as wp
 
+# Before anything touches Warp: its banner and per-module load lines would interleave with
+# progress bars. DMFD_WARP_VERBOSE=1 brings them back.
+if os.environ.get("DMFD_WARP_VERBOSE", "0") != "1":
+    wp.config.log_level = wp.LOG_WARNING
+
 GRAPH_MODES = {
     "none": wp.JaxCallableGraphMode.NONE,
     "jax": wp.JaxCallableGraphMode.JAX,
@@ -29,8 +34,7 @@ GRAPH_MODES = {
 
 @functools.cache
 def init() -> None:
-    """Initialise Warp once, quietly (its banner would interleave with progress bars)."""
-    wp.config.quiet = os.environ.get("DMFD_WARP_VERBOSE", "0") != "1"
+    """Initialise Warp once."""
     wp.init()
 
 

@@ -11,11 +11,14 @@
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 from . import jax_ops
 from .model import STENCIL, Model, cloth_model, flat_grid_positions, reference_count, rope_model, spacing_for
-from .state import CLOTH_CONFIG, ROPE_CONFIG, SimConfig, SimState, make_state
+from .state import CLOTH_CONFIG, ROPE_CONFIG, SimConfig, SimState, make_state, pin_inside_box
 
 BACKENDS = ("warp", "jax")
 
@@ -71,8 +74,29 @@ def step(model: Model, state: SimState, action, cfg: SimConfig = CLOTH_CONFIG,
     return warp_ops.env_step(model, state, a, cfg)
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "backend"))
+def step_jit(model: Model, state: SimState, action, cfg: SimConfig = CLOTH_CONFIG,
+             backend: str = "warp") -> SimState:
+    """:func:`step`, jitted once per (grid size, config, backend); the model is an argument, so
+    one compiled function serves every batch of the same shape."""
+    return step(model, state, action, cfg, backend)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "backend"))
+def rollout(model: Model, state: SimState, actions, cfg: SimConfig = CLOTH_CONFIG,
+            backend: str = "warp"):
+    """Env steps for actions [T, E, P, 4] in one ``lax.scan``; returns the final state and the
+    particle positions after every step, [T, E, N, 3]."""
+
+    def body(s, a):
+        s = step(model, s, a, cfg, backend)
+        return s, s.particle_q
+
+    return jax.lax.scan(body, state, actions)
+
+
 __all__ = [
     "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "Model", "SimConfig", "SimState", "cloth_model",
-    "flat_grid_positions", "make_state", "reference_count", "rope_model", "sanitize_action",
-    "spacing_for", "step", "validate",
+    "flat_grid_positions", "make_state", "pin_inside_box", "reference_count", "rope_model", "sanitize_action",
+    "rollout", "spacing_for", "step", "step_jit", "validate",
 ]

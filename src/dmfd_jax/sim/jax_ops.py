@@ -31,7 +31,8 @@ def effective_inv_mass(inv_mass, held):
 
 
 def picker_step(model: Model, q, picker_q, held, action, cfg: SimConfig):
-    """Mirror of ``picker_kernel``: release, move, grasp, carry; pickers in index order."""
+    """Mirror of ``picker_kernel``: release, move, grasp, carry (not below the floor); pickers
+    in index order."""
     n = q.shape[1]
     idx = jnp.arange(n)[None, :]
     for p in range(picker_q.shape[1]):
@@ -52,7 +53,9 @@ def picker_step(model: Model, q, picker_q, held, action, cfg: SimConfig):
         h = jnp.where(pick & (h < 0) & found, j, h)
         delta = new - old
         onehot = (idx == h[:, None]) & (h[:, None] >= 0)
-        q = q + jnp.where(onehot[..., None], delta[:, None, :], 0.0)
+        moved = q + delta[:, None, :]
+        moved = moved.at[..., 1].set(jnp.maximum(moved[..., 1], model.contact_radius[:, None]))
+        q = jnp.where(onehot[..., None], moved, q)
         picker_q = picker_q.at[:, p].set(new)
         held = held.at[:, p].set(h)
     return q, picker_q, held
@@ -91,9 +94,15 @@ def _shift(a, dr, dc, ny, nx):
 
 
 def project_contacts(model: Model, p, picker_q):
-    """Mirror of ``project_contacts``: ground, then boxes, then picker spheres."""
+    """Mirror of ``project_contacts``: picker spheres, then boxes, then the ground last."""
     r = model.contact_radius[:, None]
-    p = p.at[..., 1].set(jnp.maximum(p[..., 1], r))
+    for k in range(picker_q.shape[1]):
+        c = picker_q[:, k][:, None, :]
+        rad = (model.picker_radius[:, None] + model.contact_radius[:, None])[..., None]
+        d = p - c
+        length = _norm(d)[..., None]
+        hit = (length < rad) & (length > _EPS)
+        p = jnp.where(hit, c + d * (rad / jnp.where(hit, length, 1.0)), p)
     for b in range(model.box_center.shape[1]):
         c = model.box_center[:, b][:, None, :]
         h = model.box_half[:, b][:, None, :] + r[..., None]
@@ -105,13 +114,7 @@ def project_contacts(model: Model, p, picker_q):
         sgn = jnp.where(loc >= 0.0, 1.0, -1.0)
         pushed = jnp.where(jnp.arange(3) == ax[..., None], c + sgn * h, p)
         p = jnp.where(inside[..., None], pushed, p)
-    for k in range(picker_q.shape[1]):
-        c = picker_q[:, k][:, None, :]
-        rad = (model.picker_radius[:, None] + model.contact_radius[:, None])[..., None]
-        d = p - c
-        length = _norm(d)[..., None]
-        hit = (length < rad) & (length > _EPS)
-        p = jnp.where(hit, c + d * (rad / jnp.where(hit, length, 1.0)), p)
+    p = p.at[..., 1].set(jnp.maximum(p[..., 1], r))
     return p
 
 

@@ -33,13 +33,15 @@ def picker_kernel(
     pick_distance: wp.array(dtype=float),
     picker_low: wp.array(dtype=wp.vec3),
     picker_high: wp.array(dtype=wp.vec3),
+    contact_radius: wp.array(dtype=float),
     speed: float,
     q: wp.array2d(dtype=wp.vec3),
     picker_q: wp.array2d(dtype=wp.vec3),
     held: wp.array2d(dtype=wp.int32),
 ):
     """Per env, pickers in order: release if the pick flag is off, move (clipped to bounds),
-    grasp the nearest free particle within reach of the *old* centre, carry the held one."""
+    grasp the nearest free particle within reach of the *old* centre, carry the held one
+    (never below the floor: a picker low over the ground would otherwise bury it)."""
     e = wp.tid()
     n = q.shape[1]
     for p in range(picker_q.shape[1]):
@@ -73,7 +75,8 @@ def picker_kernel(
             if bj >= 0:
                 h = bj
         if h >= 0:
-            q[e, h] = q[e, h] + (new - old)
+            x = q[e, h] + (new - old)
+            q[e, h] = wp.vec3(x[0], wp.max(x[1], contact_radius[e]), x[2])
         picker_q[e, p] = new
         held[e, p] = h
 
@@ -161,19 +164,8 @@ def project_contacts(
     picker_q: wp.array2d(dtype=wp.vec3),
     picker_radius: float,
 ):
-    """Ground (y >= r), then each box (push out through the nearest face), then pickers."""
-    p = wp.vec3(p[0], wp.max(p[1], r), p[2])
-    for b in range(box_center.shape[1]):
-        c = box_center[e, b]
-        h = box_half[e, b] + wp.vec3(r, r, r)
-        loc = p - c
-        depth = wp.vec3(h[0] - wp.abs(loc[0]), h[1] - wp.abs(loc[1]), h[2] - wp.abs(loc[2]))
-        if depth[0] > 0.0 and depth[1] > 0.0 and depth[2] > 0.0:
-            ax = box_axis(depth)
-            sgn = float(1.0)
-            if loc[ax] < 0.0:
-                sgn = -1.0
-            p[ax] = c[ax] + sgn * h[ax]
+    """Picker spheres, then each box (push out through the nearest face), then the ground
+    (y >= r) last, so no projection can leave a particle below the floor."""
     rad = picker_radius + r
     for k in range(picker_q.shape[1]):
         c = picker_q[e, k]
@@ -181,6 +173,18 @@ def project_contacts(
         length = wp.length(d)
         if length < rad and length > EPS:
             p = c + d * (rad / length)
+    for b in range(box_center.shape[1]):
+        c = box_center[e, b]
+        h = box_half[e, b] + wp.vec3(r, r, r)
+        loc = p - c
+        depth = wp.vec3(h[0] - wp.abs(loc[0]), h[1] - wp.abs(loc[1]), h[2] - wp.abs(loc[2]))
+        if depth[0] > 0.0 and depth[1] > 0.0 and depth[2] > 0.0:
+            ax = box_axis(depth)
+            sgn = 1.0
+            if loc[ax] < 0.0:
+                sgn = -1.0
+            p[ax] = c[ax] + sgn * h[ax]
+    p = wp.vec3(p[0], wp.max(p[1], r), p[2])
     return p
 
 
@@ -215,10 +219,10 @@ def solve_kernel(
     r = i // nx
     c = i - r * nx
     acc = wp.vec3(0.0, 0.0, 0.0)
-    cnt = float(0.0)
+    cnt = 0.0
     for k in range(12):
-        dr = int(0)
-        dc = int(0)
+        dr = 0
+        dc = 0
         # STENCIL of model.py, in the same order
         if k == 0:
             dc = 1
@@ -320,7 +324,7 @@ def finalize_kernel(
         depth = wp.vec3(h[0] - wp.abs(loc[0]), h[1] - wp.abs(loc[1]), h[2] - wp.abs(loc[2]))
         if depth[0] > 0.0 and depth[1] > 0.0 and depth[2] > 0.0:
             ax = box_axis(depth)
-            sgn = float(1.0)
+            sgn = 1.0
             if loc[ax] < 0.0:
                 sgn = -1.0
             normal = wp.vec3(0.0, 0.0, 0.0)
@@ -333,7 +337,7 @@ def finalize_kernel(
     lt = wp.length(dxt)
     lim = friction * vn_in * dt
     if touching and lt > EPS:
-        frac = float(1.0)
+        frac = 1.0
         if lt > lim:
             frac = lim / lt
         x = x - dxt * frac

@@ -111,3 +111,17 @@ ROPE_CONFIG = SimConfig(substeps=2, iterations=4, damping=0.0, friction=1.0, sle
 
 def state_to_numpy(state: SimState) -> dict[str, np.ndarray]:
     return {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)}
+
+
+def pin_inside_box(state: SimState, center, half, margin: float = 0.0) -> SimState:
+    """Pin (inverse mass 0) every particle inside the box ``center`` +- ``half`` (+ margin).
+
+    The reference's pin box is a static FleX box that intersects the cloth: particles that start
+    inside it are trapped between box and table. Pinning them explicitly gives the same effect
+    without depending on how a solver resolves particles that start inside an obstacle.
+    ``center``/``half`` are [3] or [E, 3] (m).
+    """
+    c = jnp.asarray(center, jnp.float32).reshape(-1, 1, 3)
+    h = jnp.asarray(half, jnp.float32).reshape(-1, 1, 3) + margin
+    inside = jnp.all(jnp.abs(state.particle_q - c) <= h, axis=-1)
+    return state.replace(inv_mass=jnp.where(inside, 0.0, state.inv_mass))

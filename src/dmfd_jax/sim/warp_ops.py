@@ -55,7 +55,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         for _ in range(cfg.steps_per_action):
             # PICKERS
             wp.launch(K.picker_kernel, dim=num_envs,
-                      inputs=[action, pick_distance, picker_low, picker_high, cfg.picker_speed],
+                      inputs=[action, pick_distance, picker_low, picker_high, contact_radius, cfg.picker_speed],
                       outputs=[q, picker_q, held])
             # SELF-COLLISION LIST (once per simulator step)
             if use_self:
