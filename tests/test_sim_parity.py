@@ -91,3 +91,19 @@ def test_cloth_parity_on_gpu():
     _, tw = sim.rollout(model, state, acts, cfg, "warp")
     _, tj = sim.rollout(model, state, acts, cfg, "jax")
     assert float(jnp.max(jnp.abs(tw - tj))) <= TOL
+
+
+def test_grid_and_brute_force_self_collision_search_agree():
+    # the uniform-grid search must find exactly the brute-force list, also for a crumpled cloth
+    # whose bounding box overflows the cell table (cells grow)
+    model, state = scenes.folded_cloth(num_envs=2)
+    rng = np.random.default_rng(0)
+    q = np.asarray(state.particle_q).copy()
+    q[1] = rng.uniform(-0.05, 0.05, q[1].shape) + np.array([0.0, 0.1, 0.0])
+    state = state.replace(particle_q=jnp.asarray(q.astype(np.float32)))
+    acts = jnp.asarray(scenes.actions(2, 2, 1, (0.1, 0.2, 0.0, 1.0)))
+    grid = dataclasses.replace(scenes.TEST_CLOTH, self_search="grid")
+    brute = dataclasses.replace(scenes.TEST_CLOTH, self_search="brute")
+    _, tg = sim.rollout(model, state, acts, grid)
+    _, tb = sim.rollout(model, state, acts, brute)
+    np.testing.assert_array_equal(np.asarray(tg), np.asarray(tb))

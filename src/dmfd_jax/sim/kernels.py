@@ -81,6 +81,46 @@ def picker_kernel(
         held[e, p] = h
 
 
+@wp.func
+def insert_candidate(cand: wp.array3d(dtype=wp.int32), cand_d: wp.array3d(dtype=float), e: int, i: int,
+                     cnt: int, j: int, d: float):
+    """Insert (d, j) into the sorted list of (e, i); returns the new count. Ordered by distance,
+    then index, so the list does not depend on the order candidates are visited in."""
+    k_max = cand.shape[2]
+    pos = int(-1)
+    new_cnt = cnt
+    if cnt < k_max:
+        pos = cnt
+        new_cnt = cnt + 1
+    else:
+        dl = cand_d[e, i, k_max - 1]
+        if d < dl or (d == dl and j < cand[e, i, k_max - 1]):
+            pos = k_max - 1
+    if pos >= 0:
+        while pos > 0 and (cand_d[e, i, pos - 1] > d or (cand_d[e, i, pos - 1] == d and cand[e, i, pos - 1] > j)):
+            cand_d[e, i, pos] = cand_d[e, i, pos - 1]
+            cand[e, i, pos] = cand[e, i, pos - 1]
+            pos = pos - 1
+        cand_d[e, i, pos] = d
+        cand[e, i, pos] = j
+    return new_cnt
+
+
+@wp.func
+def pad_candidates(cand: wp.array3d(dtype=wp.int32), cand_d: wp.array3d(dtype=float), e: int, i: int, cnt: int):
+    for k in range(cnt, cand.shape[2]):
+        cand[e, i, k] = -1
+        cand_d[e, i, k] = 0.0
+
+
+@wp.func
+def filtered(i: int, j: int, nx: int):
+    """True for grid neighbours within the stencil filter (they never self-collide)."""
+    ri = i // nx
+    rj = j // nx
+    return wp.abs(ri - rj) <= FILTER and wp.abs((i - ri * nx) - (j - rj * nx)) <= FILTER
+
+
 @wp.kernel
 def candidates_kernel(
     q: wp.array2d(dtype=wp.vec3),
@@ -90,38 +130,144 @@ def candidates_kernel(
     cand: wp.array3d(dtype=wp.int32),
     cand_d: wp.array3d(dtype=float),
 ):
-    """Self-collision list: the K nearest particles outside the stencil filter within
-    self_radius + margin, nearest first (ties: lower index first), -1 padded."""
+    """Self-collision list by brute force (O(N^2) per env): the K nearest particles outside the
+    stencil filter within self_radius + margin, ordered by (distance, index), -1 padded.
+    Kept as the simple oracle of the grid search below."""
     e, i = wp.tid()
-    n = q.shape[1]
-    k_max = cand.shape[2]
     xi = q[e, i]
-    ri = i // nx
-    ci = i - ri * nx
     radius = self_radius[e] + margin
     cnt = int(0)
-    for j in range(n):
-        rj = j // nx
-        cj = j - rj * nx
-        if wp.abs(ri - rj) > FILTER or wp.abs(ci - cj) > FILTER:
+    for j in range(q.shape[1]):
+        if not filtered(i, j, nx):
             d = wp.length(xi - q[e, j])
             if d < radius:
-                pos = int(-1)
-                if cnt < k_max:
-                    pos = cnt
-                    cnt = cnt + 1
-                elif d < cand_d[e, i, k_max - 1]:
-                    pos = k_max - 1
-                if pos >= 0:
-                    while pos > 0 and cand_d[e, i, pos - 1] > d:
-                        cand_d[e, i, pos] = cand_d[e, i, pos - 1]
-                        cand[e, i, pos] = cand[e, i, pos - 1]
-                        pos = pos - 1
-                    cand_d[e, i, pos] = d
-                    cand[e, i, pos] = j
-    for k in range(cnt, k_max):
-        cand[e, i, k] = -1
-        cand_d[e, i, k] = 0.0
+                cnt = insert_candidate(cand, cand_d, e, i, cnt, j, d)
+    pad_candidates(cand, cand_d, e, i, cnt)
+
+
+# --- the same list through a uniform grid per env (O(N) per env) ---------------------------
+# grid_setup (per env: bounding box -> origin, cell size >= search radius, dims with at most
+# T cells), grid_count (atomic slot per particle in its cell), grid_scan (per-env prefix sum),
+# grid_scatter (particles sorted by cell), grid_candidates (27 neighbour cells). The atomics
+# make the order inside a cell arbitrary on a GPU; insert_candidate's (distance, index) order
+# makes the resulting list independent of it.
+
+
+@wp.kernel
+def grid_setup_kernel(
+    q: wp.array2d(dtype=wp.vec3),
+    self_radius: wp.array(dtype=float),
+    margin: float,
+    num_cells: int,
+    origin: wp.array(dtype=wp.vec3),
+    cell: wp.array(dtype=float),
+    dims: wp.array2d(dtype=wp.int32),
+):
+    e = wp.tid()
+    lo = q[e, 0]
+    hi = q[e, 0]
+    for j in range(1, q.shape[1]):
+        lo = wp.min(lo, q[e, j])
+        hi = wp.max(hi, q[e, j])
+    h = self_radius[e] + margin
+    ext = hi - lo
+    nxc = int(ext[0] / h) + 1
+    nyc = int(ext[1] / h) + 1
+    nzc = int(ext[2] / h) + 1
+    # too many cells for the table: grow the cells (still >= the search radius)
+    while nxc * nyc * nzc > num_cells:
+        h = h * 1.25
+        nxc = int(ext[0] / h) + 1
+        nyc = int(ext[1] / h) + 1
+        nzc = int(ext[2] / h) + 1
+    origin[e] = lo
+    cell[e] = h
+    dims[e, 0] = nxc
+    dims[e, 1] = nyc
+    dims[e, 2] = nzc
+
+
+@wp.func
+def cell_coord(x: wp.vec3, o: wp.vec3, h: float, dims: wp.array2d(dtype=wp.int32), e: int):
+    cx = wp.clamp(int((x[0] - o[0]) / h), 0, dims[e, 0] - 1)
+    cy = wp.clamp(int((x[1] - o[1]) / h), 0, dims[e, 1] - 1)
+    cz = wp.clamp(int((x[2] - o[2]) / h), 0, dims[e, 2] - 1)
+    return wp.vec3i(cx, cy, cz)
+
+
+@wp.kernel
+def grid_count_kernel(
+    q: wp.array2d(dtype=wp.vec3),
+    origin: wp.array(dtype=wp.vec3),
+    cell: wp.array(dtype=float),
+    dims: wp.array2d(dtype=wp.int32),
+    count: wp.array2d(dtype=wp.int32),
+    pcell: wp.array2d(dtype=wp.int32),
+    slot: wp.array2d(dtype=wp.int32),
+):
+    e, i = wp.tid()
+    c = cell_coord(q[e, i], origin[e], cell[e], dims, e)
+    flat = (c[2] * dims[e, 1] + c[1]) * dims[e, 0] + c[0]
+    pcell[e, i] = flat
+    slot[e, i] = wp.atomic_add(count, e, flat, 1)
+
+
+@wp.kernel
+def grid_scan_kernel(count: wp.array2d(dtype=wp.int32), start: wp.array2d(dtype=wp.int32)):
+    e = wp.tid()
+    total = int(0)
+    for c in range(count.shape[1]):
+        start[e, c] = total
+        total = total + count[e, c]
+
+
+@wp.kernel
+def grid_scatter_kernel(
+    pcell: wp.array2d(dtype=wp.int32),
+    slot: wp.array2d(dtype=wp.int32),
+    start: wp.array2d(dtype=wp.int32),
+    order: wp.array2d(dtype=wp.int32),
+):
+    e, i = wp.tid()
+    order[e, start[e, pcell[e, i]] + slot[e, i]] = i
+
+
+@wp.kernel
+def grid_candidates_kernel(
+    q: wp.array2d(dtype=wp.vec3),
+    self_radius: wp.array(dtype=float),
+    margin: float,
+    nx: int,
+    origin: wp.array(dtype=wp.vec3),
+    cell: wp.array(dtype=float),
+    dims: wp.array2d(dtype=wp.int32),
+    count: wp.array2d(dtype=wp.int32),
+    start: wp.array2d(dtype=wp.int32),
+    order: wp.array2d(dtype=wp.int32),
+    cand: wp.array3d(dtype=wp.int32),
+    cand_d: wp.array3d(dtype=float),
+):
+    e, i = wp.tid()
+    xi = q[e, i]
+    radius = self_radius[e] + margin
+    c = cell_coord(xi, origin[e], cell[e], dims, e)
+    cnt = int(0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                x = c[0] + dx
+                y = c[1] + dy
+                z = c[2] + dz
+                if x >= 0 and x < dims[e, 0] and y >= 0 and y < dims[e, 1] and z >= 0 and z < dims[e, 2]:
+                    flat = (z * dims[e, 1] + y) * dims[e, 0] + x
+                    s0 = start[e, flat]
+                    for k in range(count[e, flat]):
+                        j = order[e, s0 + k]
+                        if not filtered(i, j, nx):
+                            d = wp.length(xi - q[e, j])
+                            if d < radius:
+                                cnt = insert_candidate(cand, cand_d, e, i, cnt, j, d)
+    pad_candidates(cand, cand_d, e, i, cnt)
 
 
 @wp.kernel

@@ -74,6 +74,8 @@ class SimConfig:
     self_margin:      extra search radius over self_radius when building that list (m);
                       the list is rebuilt every simulator step, so the margin covers the
                       relative motion within one step
+    self_search:      how Warp builds that list: "grid" (a uniform grid per env, O(N)) or
+                      "brute" (all pairs, O(N^2)); both give the same list
     """
 
     dt: float = 0.01
@@ -90,11 +92,14 @@ class SimConfig:
     self_collision: bool = True
     self_neighbours: int = 8
     self_margin: float = 0.01
+    self_search: str = "grid"
 
     def __post_init__(self):
         for name in ("steps_per_action", "substeps", "iterations", "self_neighbours"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.self_search not in ("grid", "brute"):
+            raise ValueError(f"SimConfig.self_search must be 'grid' or 'brute', got {self.self_search!r}")
         for name in ("dt", "max_speed", "picker_speed"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")

@@ -43,6 +43,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         action: wp.array2d(dtype=wp.vec4),
         q: _A2V, qd: _A2V, picker_q: _A2V, held: _A2I,
         x0: _A2V, xa: _A2V, cand: _A3I, cand_d: _A3F,
+        g_origin: _A1V, g_cell: _A1F, g_dims: _A2I, g_count: _A2I, g_start: _A2I,
+        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I,
     ):
         num_envs, n = q_in.shape[0], q_in.shape[1]
         dims = (num_envs, n)
@@ -58,9 +60,22 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                       inputs=[action, pick_distance, picker_low, picker_high, contact_radius, cfg.picker_speed],
                       outputs=[q, picker_q, held])
             # SELF-COLLISION LIST (once per simulator step)
-            if use_self:
+            if use_self and cfg.self_search == "brute":
                 wp.launch(K.candidates_kernel, dim=dims,
                           inputs=[q, self_radius, cfg.self_margin, nx], outputs=[cand, cand_d])
+            elif use_self:
+                wp.launch(K.grid_setup_kernel, dim=num_envs,
+                          inputs=[q, self_radius, cfg.self_margin, g_count.shape[1]],
+                          outputs=[g_origin, g_cell, g_dims])
+                g_count.zero_()
+                wp.launch(K.grid_count_kernel, dim=dims, inputs=[q, g_origin, g_cell, g_dims],
+                          outputs=[g_count, g_pcell, g_slot])
+                wp.launch(K.grid_scan_kernel, dim=num_envs, inputs=[g_count], outputs=[g_start])
+                wp.launch(K.grid_scatter_kernel, dim=dims, inputs=[g_pcell, g_slot, g_start], outputs=[g_order])
+                wp.launch(K.grid_candidates_kernel, dim=dims,
+                          inputs=[q, self_radius, cfg.self_margin, nx, g_origin, g_cell, g_dims, g_count,
+                                  g_start, g_order],
+                          outputs=[cand, cand_d])
             for _ in range(cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
@@ -80,7 +95,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                   gdt, damp, dt, cfg.friction, cfg.sleep_speed, cfg.max_speed],
                           outputs=[q, qd])
 
-    return warp_bridge.callable_(env_step, num_outputs=8, graph_mode=graph_mode)
+    return warp_bridge.callable_(env_step, num_outputs=16, graph_mode=graph_mode)
 
 
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
@@ -90,8 +105,13 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
     fn = _step_callable(cfg, model.nx, model.ny, graph_mode or warp_bridge.default_graph_mode())
+    # the per-env cell table: 4 cells per particle keeps a flat cloth at its natural cell size
+    cells = 4 * n if cfg.self_collision and cfg.self_search == "grid" else 1
+    gn = n if cfg.self_collision and cfg.self_search == "grid" else 1
     dims = {"q": (e, n), "qd": (e, n), "picker_q": (e, p), "held": (e, p),
-            "x0": (e, n), "xa": (e, n), "cand": (e, n, k), "cand_d": (e, n, k)}
+            "x0": (e, n), "xa": (e, n), "cand": (e, n, k), "cand_d": (e, n, k),
+            "g_origin": (e,), "g_cell": (e,), "g_dims": (e, 3), "g_count": (e, cells), "g_start": (e, cells),
+            "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn)}
     out = fn(
         model.rest, model.stiffness, model.contact_radius, model.self_radius,
         model.box_center, model.box_half, model.picker_radius, model.pick_distance,
