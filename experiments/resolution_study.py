@@ -57,10 +57,11 @@ def fold_plan(q: np.ndarray, n: int, cfg: sim.SimConfig) -> tuple[np.ndarray, np
     return start[None], acts[:, None]
 
 
-def run_fold(n: int, iterations: int, substeps: int = 4) -> tuple[np.ndarray, float]:
-    """Final positions of the four grid corners [4, 3] and the wall time."""
+def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None) -> tuple[np.ndarray, float]:
+    """Final positions of the four grid corners [4, 3] and the wall time. ``self_radius``
+    None: the grid spacing (the default of :func:`sim.cloth_model`)."""
     s = sim.spacing_for(SIDE, n)
-    model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE],
+    model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
                             picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0))
     cfg = dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
@@ -79,22 +80,25 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", nargs="+", type=int, default=[5, 10, 20, 30])
     ap.add_argument("--reference", type=int, default=120)
     ap.add_argument("--reference-iterations", type=int, default=30)
+    ap.add_argument("--self-radius", type=float, default=None,
+                    help="self-collision distance (m) at every resolution; default: each grid's spacing")
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     device = "cpu" if dev.platform == "cpu" else dev.device_kind.replace(" ", "_")
 
-    ref, t_ref = run_fold(args.reference, args.reference_iterations)
+    ref, t_ref = run_fold(args.reference, args.reference_iterations, self_radius=args.self_radius)
     print(f"reference {args.reference}x{args.reference}, {args.reference_iterations} passes: {t_ref:.1f} s")
     print("reference corners (m):\n" + np.array2string(ref, precision=4))
     records = []
     print(f"{'res':>4s} {'passes':>6s} {'mean corner err (cm)':>21s} {'max (cm)':>9s} {'time (s)':>9s}")
     for n in args.resolutions:
         for it in args.iterations:
-            corners, t = run_fold(n, it)
+            corners, t = run_fold(n, it, self_radius=args.self_radius)
             err = np.linalg.norm(corners - ref, axis=-1)
             rec = {"device": device, "resolution": n, "iterations": it,
                    "reference_resolution": args.reference, "reference_iterations": args.reference_iterations,
+                   "self_radius": args.self_radius,
                    "mean_corner_error_m": float(err.mean()), "max_corner_error_m": float(err.max()),
                    "corners": corners.tolist(), "reference_corners": ref.tolist(), "seconds": round(t, 2)}
             records.append(rec)
