@@ -415,15 +415,16 @@ def solve_kernel(
         rs = self_radius[e]
         for kk in range(cand.shape[2]):
             j = cand[e, i, kk]
-            if j >= 0:
-                wj = eff_w(inv_mass, held, e, j)
-                d = xi - x[e, j]
-                length = wp.length(d)
-                wsum = wi + wj
-                if length < rs and length > EPS and wsum > 0.0:
-                    s = (wi / wsum) * ((rs - length) / length)
-                    acc = acc + d * s
-                    cnt = cnt + 1.0
+            if j < 0:
+                break  # the list is -1 padded at its end: most particles read one entry
+            wj = eff_w(inv_mass, held, e, j)
+            d = xi - x[e, j]
+            length = wp.length(d)
+            wsum = wi + wj
+            if length < rs and length > EPS and wsum > 0.0:
+                s = (wi / wsum) * ((rs - length) / length)
+                acc = acc + d * s
+                cnt = cnt + 1.0
     p = xi
     if cnt > 0.0:
         p = xi + acc * (relaxation / wp.max(cnt, 1.0))
