@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 ARGS   ?=
 
-.PHONY: setup test test-fast lint bench-sim
+.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,3 +29,33 @@ lint: $(STAMP)
 # Env-steps/s of the simulator, Warp and the pure-JAX twin side by side; JSON to experiments/results/.
 bench-sim: $(STAMP)
 	$(BIN)/python experiments/bench_sim.py $(ARGS)
+
+# Expert demonstrations (dataset + p_hat stats): make experts ENV=cloth_fold_diag N=100 ARGS="--obs image".
+ENV ?= cloth_fold_diag
+N   ?= 100
+experts: $(STAMP)
+	$(BIN)/python experiments/experts.py --env $(ENV) --episodes $(N) $(ARGS)
+
+# Train DMfD or a baseline: make train ENV=cloth_fold_diag [OBS=image ALGO=dmfd SEEDS=5 STEPS=...].
+# On a CPU-only machine the default budget is the small 'cpu' one (minutes); on a GPU, the paper's.
+ALGO  ?= dmfd
+OBS   ?= state
+SEEDS ?= 1
+STEPS ?=
+RUN   ?= runs/$(ENV)_$(OBS)_$(ALGO)
+STEPS_ARG := $(if $(STEPS),--total-env-steps $(STEPS),)
+train: $(STAMP)
+	$(BIN)/python experiments/train.py --env $(ENV) --algo $(ALGO) --obs-mode $(OBS) --num-seeds $(SEEDS) \
+		--run-dir $(RUN) $(STEPS_ARG) $(ARGS)
+
+# Evaluate a run's last checkpoint (the paper's protocol: 5 seeds x 20 episodes).
+CKPT ?= $(RUN)
+eval: $(STAMP)
+	$(BIN)/python experiments/eval.py --run-dir $(CKPT) $(ARGS)
+
+# Updates/s and env-steps/s of the whole training loop; JSON to experiments/results/.
+bench-train: $(STAMP)
+	$(BIN)/python experiments/bench_train.py $(ARGS)
+
+bench-render: $(STAMP)
+	$(BIN)/python experiments/bench_render.py $(ARGS)

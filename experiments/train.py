@@ -1,0 +1,61 @@
+"""Train DMfD or a baseline (AWAC, SAC, SAC-LfD) on one environment, N seeds in one program.
+
+    python experiments/train.py --env probe --algo dmfd --total-env-steps 20000 --num-envs 8
+    python experiments/train.py --help        # every field of the config, documented
+
+Writes to --run-dir: train/eval JSONL + CSV, TensorBoard events, learning_curve.png, checkpoints/
+(resumed automatically), final_eval.json. Bad settings exit with one error line before anything is
+compiled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+from dmfd_jax.train import TrainConfig, config_to_dict, get_demos, make_env, resolve_config
+
+
+def main(config: TrainConfig) -> dict:
+    try:
+        config = resolve_config(config)
+        env, params = make_env(config.env, config.num_envs, config.obs_mode, config.horizon)
+        eval_env, _ = make_env(config.env, config.eval_episodes, config.obs_mode, config.horizon)
+        demos, params = get_demos(config, env, params)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+    from dmfd_jax.checkpoint import Checkpointer, CheckpointError
+    from dmfd_jax.logging import Logger
+    from dmfd_jax.train import train
+
+    os.makedirs(config.run_dir, exist_ok=True)
+    with open(os.path.join(config.run_dir, "config.json"), "w") as f:
+        json.dump(config_to_dict(config), f, indent=2)
+    ckpt = Checkpointer(os.path.join(config.run_dir, "checkpoints"), max_to_keep=config.keep_checkpoints)
+    with Logger(config.run_dir, progress=config.progress, tensorboard=config.tensorboard) as logger:
+        try:
+            result = train(config, env, params, demos, eval_env=eval_env, logger=logger, checkpointer=ckpt)
+        except CheckpointError as err:
+            print(f"error: {err}", file=sys.stderr)
+            raise SystemExit(2) from None
+    ckpt.close()
+    final = result.history[-1] if result.history else {}
+    summary = {"env": config.env, "algo": config.algo, "obs_mode": config.obs_mode,
+               "env_steps": result.chunks_done * config.chunk_env_steps, "num_seeds": config.num_seeds,
+               "final_eval": final}
+    with open(os.path.join(config.run_dir, "final_eval.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    if final:
+        print(f"final p_hat(H): mean {final['eval_mean']:.3f} +- {final['eval_std']:.3f}, median "
+              f"{final['eval_median']:.3f} [{final['eval_q25']:.3f}, {final['eval_q75']:.3f}] "
+              f"over {final['eval_n']} episodes; run dir {config.run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.cli(TrainConfig))

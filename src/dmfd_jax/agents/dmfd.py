@@ -1,0 +1,384 @@
+"""The DMfD agent and its baselines as configurations of the same parts.
+
+``make_agent(config, action_dim, use_image)`` returns ``Agent(init, act, update)``, pure functions:
+
+    agent_state = agent.init(key, obs_example)                   # obs_example: Observation [B, ...]
+    action = agent.act(agent_state.actor_params, obs, key)        # sample; key=None -> mean
+    agent_state, metrics = agent.update(agent_state, batch, key)  # one gradient step
+
+One ``update`` = critic step, then actor step (with the freshly updated critics, frozen), then the
+SAC temperature (only when learned), then Polyak averaging of the target critics (tau = 0.005).
+Adam 3e-4 for both; the actor's weight decay is the reference's coupled L2 (PyTorch
+``Adam(weight_decay=1e-4)``: decay added to the gradient before Adam).
+
+Presets (``PRESETS``): the differences between the algorithms are only these knobs:
+
+| preset  | w_E | alpha            | entropy in backup | bootstrap at horizon | demos | RSI         |
+|---------|-----|------------------|-------------------|----------------------|-------|-------------|
+| dmfd    | 0.1 | 0.5 fixed        | no                | no (terminal)        | yes   | 0.2 / 0.3   |
+| awac    | 0   | (unused)         | no                | no                   | yes   | 0           |
+| sac     | 1   | learned, init 0.1| yes               | yes                  | no    | 0           |
+| sac_lfd | 1   | learned, init 0.1| yes               | yes                  | yes   | 0           |
+
+Baselines (``BASELINES``, reference_setup.md §9; ``ALGOS`` = both tables) add these knobs:
+
+| preset   | on top of     | what changes                                                                   |
+|----------|---------------|--------------------------------------------------------------------------------|
+| bc       | -             | ``objective='bc'``: actor only, MSE to demo actions, demo rows only, 512 wide   |
+| sac_bc   | sac_lfd       | actor first trained by BC for ``bc_pretrain_steps`` on the demos (same run)     |
+| sac_drq  | sac (image)   | K = M = 2 random-shift views averaged in target / critic loss; batch 128, lr 1e-3, tau 0.01 |
+| sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key encoder) |
+
+Preset values fill fields left ``None`` or at their ``AgentConfig`` default (a baseline's width,
+batch or learning rate differ from the defaults; setting a field to its default value explicitly
+therefore does not override a preset).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ..buffer import Transition, random_shift
+from ..env import Observation
+from . import losses
+from .networks import ACTIVATIONS, ENCODERS, Actor, ImageEncoder, TwinCritic
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Agent hyper-parameters. Fields left ``None`` are filled from the ALGO preset."""
+
+    hidden_dim: int = 1024
+    """Width of the two hidden dense layers of the actor and the critics (paper: 1024)."""
+    activation: str = "tanh"
+    """Activation of the dense layers: tanh (paper), relu (public code, state) or leaky_relu (code, image)."""
+    encoder: str = "paper"
+    """Image encoder: 'paper' (4 conv 3x3/32/stride 1, flattened) or 'code' (conv stride 2 first, 50-d LN+tanh)."""
+    feature_dim: int = 50
+    """Feature size of the 'code' image encoder."""
+    gamma: float = 0.9
+    """Discount factor (paper 0.9; public code 0.99)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics, applied after every gradient step."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    actor_weight_decay: float = 1e-4
+    """Coupled L2 weight decay of the actor (PyTorch Adam weight_decay); critics have none."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    awac_beta: float = 2.0
+    """AWAC temperature: weights = batch_size * softmax(advantage / beta) over the batch."""
+    entropy_weight: float | None = None
+    """w_E in L_pi = (1 - w_E) L_A + w_E L_E (preset: dmfd 0.1, awac 0, sac 1)."""
+    entropy_alpha: float | None = None
+    """alpha in L_E (fixed) or the initial value when learned (preset: dmfd/awac 0.5, sac 0.1)."""
+    learn_alpha: bool | None = None
+    """Learn alpha with the SAC temperature loss towards target_entropy (preset: sac only)."""
+    alpha_lr: float = 1e-4
+    """Adam learning rate of log alpha (when learned)."""
+    target_entropy: float | None = None
+    """Target entropy of the learned alpha; None = -action_dim."""
+    backup_entropy: bool | None = None
+    """Subtract alpha * log pi(a'|s') in the critic target (preset: sac only; DMfD uses alpha = 0 there)."""
+    bootstrap_at_horizon: bool | None = None
+    """Bootstrap through the horizon (infinite-horizon SAC baselines); DMfD treats it as terminal (b = r)."""
+    log_std_min: float = -6.0
+    """log sigma = log_std_min + (log_std_max - log_std_min) * sigmoid(theta), theta init 0."""
+    log_std_max: float = 0.0
+    """Upper bound of log sigma (see log_std_min)."""
+    compute_dtype: str = "float32"
+    """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
+    # --- baselines (reference_setup.md §9) ---
+    objective: str = "rl"
+    """'rl' (actor-critic, all presets but bc) or 'bc' (behaviour cloning: actor only, demo rows only)."""
+    bc_loss: str = "mse"
+    """BC loss: 'mse' (mean action vs demo action, the reference) or 'nll' (Gaussian NLL, fits sigma too)."""
+    bc_lr: float = 5e-4
+    """Adam learning rate of BC (bc, and the pre-training of sac_bc); reference run_bc.py."""
+    bc_adam_b1: float = 0.95
+    """Adam beta1 of BC (reference: betas (0.95, 0.9))."""
+    bc_adam_b2: float = 0.9
+    """Adam beta2 of BC."""
+    bc_batch_size: int = 512
+    """Batch of the BC pre-training of sac_bc (bc itself samples batch_size, 512 by its preset)."""
+    bc_pretrain_steps: int = 0
+    """sac_bc: BC gradient steps on the demos at init, before RL starts (0 = none)."""
+    target_augs: int = 0
+    """DrQ K: random-shift views of s' averaged in the critic target (0 = use the batch as sampled)."""
+    q_augs: int = 0
+    """DrQ M: random-shift views of s averaged in the critic loss; the first view feeds the actor (0 = as sampled)."""
+    aug_pad: int = 2
+    """Pad of the in-update random shift (per sample) of sac_drq / sac_curl; the buffer's crop is then off."""
+    curl_weight: float = 0.0
+    """Weight of CURL's InfoNCE loss added to the actor loss (0 = off; sac_curl 1); needs encoder 'code'."""
+    encoder_tau: float = 0.05
+    """Polyak rate of CURL's momentum key encoder."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    agent: dict
+    use_demos: bool
+    rsi: bool  # RSI on: rsi_prob 0.2 (state) / 0.3 (image)
+    demo_only: bool = False  # sample gradient batches from the (protected) demo rows only (bc)
+    image_only: bool = False  # the method is defined on images (sac_drq, sac_curl)
+
+
+PRESETS: dict[str, Preset] = {
+    "dmfd": Preset(dict(entropy_weight=0.1, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
+                        bootstrap_at_horizon=False), use_demos=True, rsi=True),
+    "awac": Preset(dict(entropy_weight=0.0, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
+                        bootstrap_at_horizon=False), use_demos=True, rsi=False),
+    "sac": Preset(dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True,
+                       bootstrap_at_horizon=True), use_demos=False, rsi=False),
+    "sac_lfd": Preset(dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True,
+                           bootstrap_at_horizon=True), use_demos=True, rsi=False),
+}
+
+
+_SAC = dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True, bootstrap_at_horizon=True)
+
+# The remaining baselines (§9). Kept apart from PRESETS (the paper's four RL configurations).
+BASELINES: dict[str, Preset] = {
+    # the RL knobs are unused by BC; filled so the config resolves like any other
+    "bc": Preset(dict(_SAC, objective="bc", hidden_dim=512, batch_size=512), use_demos=True, rsi=False,
+                 demo_only=True),
+    "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False),
+    # DrQ's config.yml: batch 128, lr 1e-3, critic tau 0.01; its DrQ-style encoder is 'code'
+    "sac_drq": Preset(dict(_SAC, target_augs=2, q_augs=2, batch_size=128, actor_lr=1e-3, critic_lr=1e-3, tau=0.01,
+                           encoder="code"), use_demos=False, rsi=False, image_only=True),
+    # CURL: RAD-style single random-shift view for the RL losses + the contrastive term
+    "sac_curl": Preset(dict(_SAC, target_augs=1, q_augs=1, curl_weight=1.0, encoder="code"), use_demos=False,
+                       rsi=False, image_only=True),
+}
+
+ALGOS: dict[str, Preset] = {**PRESETS, **BASELINES}
+
+
+def resolve_agent_config(config: AgentConfig, algo: str) -> AgentConfig:
+    """Fill the fields left ``None`` (or at their default, see the module docstring) from ``algo``."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown ALGO {algo!r}; valid: {', '.join(ALGOS)}")
+    defaults = AgentConfig()
+    fill = {k: v for k, v in ALGOS[algo].agent.items()
+            if getattr(config, k) is None or getattr(config, k) == getattr(defaults, k)}
+    return dataclasses.replace(config, **fill)
+
+
+def check_agent_config(c: AgentConfig) -> None:
+    """Raise ValueError (one line) on a bad setting."""
+    unresolved = [f.name for f in dataclasses.fields(c) if getattr(c, f.name) is None and f.name != "target_entropy"]
+    if unresolved:
+        raise ValueError(f"agent config not resolved (call resolve_agent_config): {unresolved}")
+    if c.activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {c.activation!r}; valid: {', '.join(ACTIVATIONS)}")
+    if c.encoder not in ENCODERS:
+        raise ValueError(f"unknown encoder {c.encoder!r}; valid: {', '.join(ENCODERS)}")
+    if c.compute_dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"compute_dtype must be float32 or bfloat16, got {c.compute_dtype!r}")
+    if not 0.0 <= c.entropy_weight <= 1.0:
+        raise ValueError(f"entropy_weight must be in [0, 1], got {c.entropy_weight}")
+    if not 0.0 < c.gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {c.gamma}")
+    if not 0.0 < c.tau <= 1.0:
+        raise ValueError(f"tau must be in (0, 1], got {c.tau}")
+    for name in ("hidden_dim", "batch_size", "feature_dim"):
+        if getattr(c, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
+    if c.awac_beta <= 0:
+        raise ValueError(f"awac_beta must be > 0, got {c.awac_beta}")
+    if c.objective not in ("rl", "bc"):
+        raise ValueError(f"objective must be 'rl' or 'bc', got {c.objective!r}")
+    if c.bc_loss not in ("mse", "nll"):
+        raise ValueError(f"bc_loss must be 'mse' or 'nll', got {c.bc_loss!r}")
+    for name in ("bc_pretrain_steps", "target_augs", "q_augs", "aug_pad"):
+        if getattr(c, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
+    if c.curl_weight < 0:
+        raise ValueError(f"curl_weight must be >= 0, got {c.curl_weight}")
+    if c.curl_weight > 0 and c.encoder != "code":
+        raise ValueError("CURL (curl_weight > 0) needs encoder 'code' (its bilinear W is feature_dim^2)")
+
+
+def agent_augments(c: AgentConfig) -> bool:
+    """The update draws its own random-shift views (DrQ / CURL), so the buffer must not crop."""
+    return c.target_augs > 0 or c.q_augs > 0 or c.curl_weight > 0
+
+
+@struct.dataclass
+class AgentState:
+    """Parameters and optimiser states (one seed). log_alpha: [] float32 (constant unless learned);
+    steps: [] int32 gradient steps done."""
+
+    actor_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    log_alpha: jnp.ndarray
+    alpha_opt_state: Any
+    steps: jnp.ndarray
+    aux: Any = None
+    """CURL: dict(w, w_opt_state, key_encoder); a [] float32 placeholder otherwise (keeps checkpoints simple)."""
+
+
+class Agent(NamedTuple):
+    init: Any
+    act: Any
+    update: Any
+    actor: Actor
+    critic: TwinCritic
+    config: AgentConfig
+
+
+def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
+    check_agent_config(config)
+    c = config
+    if c.objective == "bc":
+        from .baselines import make_bc_agent
+
+        return make_bc_agent(config, action_dim, use_image)
+    if agent_augments(c) and not use_image:
+        raise ValueError("DrQ / CURL augmentations (target_augs, q_augs, curl_weight) need image observations")
+    dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
+    actor = Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
+                  c.log_std_min, c.log_std_max, dtype)
+    critic = TwinCritic(use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim, dtype)
+    actor_tx = optax.chain(optax.add_decayed_weights(c.actor_weight_decay), optax.adam(c.actor_lr))
+    critic_tx = optax.adam(c.critic_lr)
+    alpha_tx = optax.adam(c.alpha_lr)
+    target_entropy = -float(action_dim) if c.target_entropy is None else c.target_entropy
+
+    use_curl = c.curl_weight > 0
+    encoder = ImageEncoder(c.encoder, feature_dim=c.feature_dim, dtype=dtype)
+    curl_tx = optax.adam(c.actor_lr)
+
+    def actor_encoder_params(actor_params):
+        return {"params": actor_params["params"]["ImageEncoder_0"]}
+
+    def init(key, obs: Observation) -> AgentState:
+        ka, kc, kw = jax.random.split(key, 3)
+        b = obs.state.shape[0]
+        actor_params = actor.init(ka, obs)
+        critic_params = critic.init(kc, obs, jnp.zeros((b, action_dim), jnp.float32))
+        log_alpha = jnp.asarray(jnp.log(c.entropy_alpha), jnp.float32)
+        aux = jnp.zeros((), jnp.float32)
+        if use_curl:  # CURL initialises W ~ U[0, 1) (torch.rand) and the key encoder as a copy
+            w = jax.random.uniform(kw, (c.feature_dim, c.feature_dim), jnp.float32)
+            aux = dict(w=w, w_opt_state=curl_tx.init(w), key_encoder=actor_encoder_params(actor_params))
+        return AgentState(actor_params=actor_params, critic_params=critic_params,
+                          target_critic_params=critic_params, actor_opt_state=actor_tx.init(actor_params),
+                          critic_opt_state=critic_tx.init(critic_params), log_alpha=log_alpha,
+                          alpha_opt_state=alpha_tx.init(log_alpha), steps=jnp.zeros((), jnp.int32), aux=aux)
+
+    def act(actor_params, obs: Observation, key=None) -> jnp.ndarray:
+        """Stochastic action mean + sigma eps, or the mean when ``key`` is None; [B, A]."""
+        mean, log_std = actor.apply(actor_params, obs)
+        if key is None:
+            return mean
+        return losses.gaussian_sample(key, mean, log_std)
+
+    def views(key, obs: Observation, n: int) -> list[Observation]:
+        """n independent random-shift views (one offset per sample, as DrQ's/CURL's crops); n = 0: obs."""
+        if n == 0:
+            return [obs]
+        return [obs.replace(image=random_shift(k, obs.image, c.aug_pad, per_sample=True))
+                for k in jax.random.split(key, n)]
+
+    def update(state: AgentState, batch: Transition, key) -> tuple[AgentState, dict]:
+        chex.assert_rank(batch.reward, 1)
+        k_next, k_pi = jax.random.split(key)  # the DMfD/SAC keys, unchanged by the baselines' extra draws
+        k_tv, k_qv, k_pos = (jax.random.fold_in(key, i) for i in (1, 2, 3))
+        alpha = jnp.exp(state.log_alpha)
+        next_views = views(k_tv, batch.next_obs, c.target_augs)
+        obs_views = views(k_qv, batch.obs, c.q_augs)
+
+        # CRITIC: y = r + gamma (1 - d) min Q'(s', a'), a' ~ pi(.|s') of the current actor
+        # (DrQ: averaged over K views of s', each with its own a')
+        terminal = batch.terminated if c.bootstrap_at_horizon else (batch.terminated | batch.truncated)
+        discount = 1.0 - terminal.astype(jnp.float32)
+        q_nexts, logp_nexts = [], []
+        for i, nobs in enumerate(next_views):
+            mean_n, log_std_n = actor.apply(state.actor_params, nobs)
+            a_next = losses.gaussian_sample(k_next if i == 0 else jax.random.fold_in(k_next, i), mean_n, log_std_n)
+            logp_nexts.append(losses.gaussian_log_prob(mean_n, log_std_n, a_next))
+            q_nexts.append(critic.apply(state.target_critic_params, nobs, a_next))
+        logp_arg = jnp.stack(logp_nexts) if c.backup_entropy else None
+        target = losses.drq_target(batch.reward, discount, jnp.stack(q_nexts), c.gamma, logp_arg, alpha)
+
+        def critic_loss_fn(params):
+            q = jnp.stack([critic.apply(params, o, batch.action) for o in obs_views])  # [M, C, B]
+            return losses.drq_critic_loss(q, target), q[0]
+
+        (l_q, q_buf), g_c = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
+        upd, critic_opt_state = critic_tx.update(g_c, state.critic_opt_state, state.critic_params)
+        critic_params = optax.apply_updates(state.critic_params, upd)
+
+        # ACTOR: critics frozen (no gradient to critic_params); one a~ serves both terms as in the reference
+        obs_pi = obs_views[0]
+        q_old = jnp.min(critic.apply(critic_params, obs_pi, batch.action), axis=0)
+        z_pos = None
+        if use_curl:  # positive: another view of the same s through the momentum key encoder
+            pos = views(k_pos, batch.obs, 1)[0]
+            z_pos = encoder.apply(state.aux["key_encoder"], pos.image)
+
+        def actor_loss_fn(params, w):
+            mean, log_std = actor.apply(params, obs_pi)
+            a_pi = losses.gaussian_sample(k_pi, mean, log_std)
+            logp_pi = losses.gaussian_log_prob(mean, log_std, a_pi)
+            q_pi = jnp.min(critic.apply(critic_params, obs_pi, a_pi), axis=0)
+            wts = losses.advantage_weights(q_old - q_pi, c.awac_beta)
+            logp_buf = losses.gaussian_log_prob(mean, log_std, batch.action)
+            l_a = losses.awac_loss(logp_buf, wts)
+            l_e = losses.entropy_loss(logp_pi, q_pi, alpha)
+            aux = dict(awac_loss=l_a, entropy_loss=l_e, log_prob_pi=jnp.mean(logp_pi),
+                       log_prob_buffer=jnp.mean(logp_buf), adv_weight_max=jnp.max(wts),
+                       advantage=jnp.mean(q_old - q_pi), sigma=jnp.mean(jnp.exp(log_std)))
+            loss = losses.actor_loss(l_a, l_e, c.entropy_weight)
+            if use_curl:  # InfoNCE on the actor's encoder (anchor: the view the actor is trained on)
+                z_anchor = encoder.apply(actor_encoder_params(params), obs_pi.image)
+                l_c = losses.curl_loss(losses.curl_logits(z_anchor, z_pos, w))
+                aux["curl_loss"] = l_c
+                loss = loss + c.curl_weight * l_c
+            return loss, aux
+
+        w0 = state.aux["w"] if use_curl else jnp.zeros(())
+        (l_pi, aux), (g_a, g_w) = jax.value_and_grad(actor_loss_fn, argnums=(0, 1), has_aux=True)(
+            state.actor_params, w0)
+        upd, actor_opt_state = actor_tx.update(g_a, state.actor_opt_state, state.actor_params)
+        actor_params = optax.apply_updates(state.actor_params, upd)
+        agent_aux = state.aux
+        if use_curl:
+            upd, w_opt_state = curl_tx.update(g_w, state.aux["w_opt_state"], w0)
+            key_encoder = optax.incremental_update(actor_encoder_params(actor_params), state.aux["key_encoder"],
+                                                   c.encoder_tau)
+            agent_aux = dict(w=optax.apply_updates(w0, upd), w_opt_state=w_opt_state, key_encoder=key_encoder)
+
+        # TEMPERATURE (SAC baselines)
+        log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
+        if c.learn_alpha:
+            g_al = jax.grad(losses.alpha_loss)(log_alpha, aux["log_prob_pi"], target_entropy)
+            upd, alpha_opt_state = alpha_tx.update(g_al, alpha_opt_state, log_alpha)
+            log_alpha = optax.apply_updates(log_alpha, upd)
+
+        # TARGETS
+        target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, c.tau)
+
+        new = AgentState(actor_params=actor_params, critic_params=critic_params,
+                         target_critic_params=target_critic_params, actor_opt_state=actor_opt_state,
+                         critic_opt_state=critic_opt_state, log_alpha=log_alpha,
+                         alpha_opt_state=alpha_opt_state, steps=state.steps + 1, aux=agent_aux)
+        metrics = dict(critic_loss=l_q, actor_loss=l_pi, q=jnp.mean(q_buf), target=jnp.mean(target),
+                       alpha=jnp.exp(log_alpha), **aux)
+        return new, metrics
+
+    return Agent(init=init, act=act, update=update, actor=actor, critic=critic, config=config)

@@ -1,0 +1,133 @@
+"""Actor and twin critics (flax linen) of DMfD.
+
+State mode: actor MLP [D -> H -> H] and critics MLP [D + A -> H -> H -> 1], H = ``hidden_dim``
+(1024 in the paper), activation tanh (paper) or relu / leaky_relu (the public code).
+
+Image mode (asymmetric): the actor sees the image only, each critic its own image encoder plus the
+reduced state and the action. Encoders (input uint8 [B, H, W, 3], divided by 255):
+
+* ``"paper"``: 4 x Conv(32, 3x3, stride 1, VALID) + LeakyReLU, flattened (32x32 -> 24x24x32), then
+  the 2 x H dense trunk (paper Sec. IV).
+* ``"code"``: Conv(32, 3x3, stride 2) then 3 x Conv(32, 3x3, stride 1), LeakyReLU, flattened
+  (32 -> 15 -> 13 -> 11 -> 9; 2592), Dense(feature_dim = 50) + LayerNorm + tanh (the public
+  code's DrQ-style encoder, ~4x cheaper).
+
+Actor head: mean = tanh(Dense(A)); state-independent log sigma = lo + (hi - lo) sigmoid(theta),
+(lo, hi) = (-6, 0), theta initialised 0 (sigma_0 = e^-3); a = mean + sigma eps, no tanh on the
+sample; the deterministic (evaluation) action is the mean.
+
+``dtype`` is the matmul/conv compute dtype (``bfloat16`` for mixed precision on a GPU); parameters
+stay float32 and outputs are returned in float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from ..env import Observation
+
+ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "leaky_relu": nn.leaky_relu}
+ENCODERS = ("paper", "code")
+
+
+class ImageEncoder(nn.Module):
+    kind: str = "paper"
+    channels: int = 32
+    feature_dim: int = 50
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, image: jnp.ndarray) -> jnp.ndarray:
+        x = image.astype(self.dtype) / 255.0
+        strides = (2, 1, 1, 1) if self.kind == "code" else (1, 1, 1, 1)
+        for s in strides:
+            x = nn.leaky_relu(nn.Conv(self.channels, (3, 3), strides=(s, s), padding="VALID", dtype=self.dtype)(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        if self.kind == "code":
+            x = nn.Dense(self.feature_dim, dtype=self.dtype)(x)
+            x = jnp.tanh(nn.LayerNorm(dtype=jnp.float32)(x.astype(jnp.float32)))
+        return x
+
+
+class MLP(nn.Module):
+    hidden_dim: int = 1024
+    num_layers: int = 2
+    activation: str = "tanh"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
+        for _ in range(self.num_layers):
+            x = act(nn.Dense(self.hidden_dim, dtype=self.dtype)(x))
+        return x
+
+
+class Actor(nn.Module):
+    """obs -> (mean [B, A], log_std [A]). Uses ``obs.image`` when ``use_image`` else ``obs.state``."""
+
+    action_dim: int
+    use_image: bool = False
+    hidden_dim: int = 1024
+    activation: str = "tanh"
+    encoder: str = "paper"
+    feature_dim: int = 50
+    log_std_min: float = -6.0
+    log_std_max: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, obs: Observation):
+        if self.use_image:
+            x = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
+        else:
+            x = obs.state.astype(self.dtype)
+        x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(x)
+        mean = jnp.tanh(nn.Dense(self.action_dim, dtype=self.dtype)(x).astype(jnp.float32))
+        theta = self.param("log_std_theta", nn.initializers.zeros, (self.action_dim,), jnp.float32)
+        log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * nn.sigmoid(theta)
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    """(obs, action) -> Q [B]. Image mode: concat(own encoder(image), state, action)."""
+
+    use_image: bool = False
+    hidden_dim: int = 1024
+    activation: str = "tanh"
+    encoder: str = "paper"
+    feature_dim: int = 50
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, obs: Observation, action: jnp.ndarray):
+        parts = [obs.state.astype(self.dtype), action.astype(self.dtype)]
+        if self.use_image:
+            feat = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
+            parts = [feat.astype(self.dtype)] + parts
+        x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(jnp.concatenate(parts, axis=-1))
+        return nn.Dense(1, dtype=self.dtype)(x)[..., 0].astype(jnp.float32)
+
+
+class TwinCritic(nn.Module):
+    """Two independent critics (own parameters, own encoders) evaluated as one batched op:
+    (obs, action) -> Q [2, B]."""
+
+    use_image: bool = False
+    hidden_dim: int = 1024
+    activation: str = "tanh"
+    encoder: str = "paper"
+    feature_dim: int = 50
+    dtype: Any = jnp.float32
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs: Observation, action: jnp.ndarray):
+        ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
+                           in_axes=None, out_axes=0, axis_size=self.num_critics)
+        return ensemble(self.use_image, self.hidden_dim, self.activation, self.encoder, self.feature_dim,
+                        self.dtype)(obs, action)

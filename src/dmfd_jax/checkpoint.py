@@ -1,0 +1,186 @@
+"""Checkpoints of the training state: the ONLY module that imports Orbax.
+
+A checkpoint (``<dir>/<env_step>/``) is self-describing: it holds
+
+* ``state``: the whole vmapped :class:`~dmfd_jax.train.RunnerState` (agent, optimisers, replay
+  buffer, env state, keys), so a resumed run continues bit for bit;
+* ``policy``: the actor parameters alone (small; what ``experiments/eval.py`` reads);
+* ``config``: the training config as JSON;
+* ``dmfd_manifest.json``: size of every file (and a SHA-256 of the files under 16 MiB), checked
+  before restoring so truncated or corrupted checkpoints give a clear :class:`CheckpointError`
+  instead of a deep Orbax/TensorStore traceback (or silently wrong numbers).
+
+Saving is synchronous on purpose: the trainer donates the runner state to the next chunk, and an
+asynchronous save could still be reading those buffers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+MANIFEST = "dmfd_manifest.json"
+HASH_LIMIT = 16 * 2**20  # files up to this size are hashed; larger ones are checked by size
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, truncated, corrupted or does not match the run."""
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files(root: str) -> list[str]:
+    out = []
+    for d, _, names in os.walk(root):
+        for n in names:
+            rel = os.path.relpath(os.path.join(d, n), root)
+            if rel != MANIFEST:
+                out.append(rel)
+    return sorted(out)
+
+
+def _json_roundtrip(d: dict) -> dict:
+    return json.loads(json.dumps(d))
+
+
+class Checkpointer:
+    """Save every call to :meth:`save`, keep the last ``max_to_keep``, restore the latest."""
+
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 3):
+        self.directory = os.path.abspath(os.fspath(directory))
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                               enable_async_checkpointing=False)
+        self._mngr = ocp.CheckpointManager(self.directory, options=options,
+                                           item_names=("state", "policy", "config"))
+
+    # ----------------------------------------------------------------------------------------
+    def steps(self) -> list[int]:
+        return sorted(self._mngr.all_steps())
+
+    def latest_step(self) -> int | None:
+        return self._mngr.latest_step()
+
+    def step_dir(self, step: int) -> str:
+        return os.path.join(self.directory, str(step))
+
+    def save(self, step: int, state: Any, config: dict, policy: Any = None) -> None:
+        items = {"state": ocp.args.StandardSave(state), "config": ocp.args.JsonSave(_json_roundtrip(config))}
+        if policy is not None:
+            items["policy"] = ocp.args.StandardSave(policy)
+        self._mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
+        self._mngr.wait_until_finished()
+        self._write_manifest(int(step))
+
+    def _write_manifest(self, step: int) -> None:
+        root = self.step_dir(step)
+        entries = {}
+        for rel in _files(root):
+            p = os.path.join(root, rel)
+            size = os.path.getsize(p)
+            entries[rel] = {"size": size, "sha256": _sha256(p) if size <= HASH_LIMIT else None}
+        tmp = os.path.join(root, MANIFEST + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump({"step": step, "files": entries}, f)
+        os.replace(tmp, os.path.join(root, MANIFEST))
+
+    def verify(self, step: int) -> None:
+        """Raise :class:`CheckpointError` if the files of checkpoint ``step`` differ from its manifest."""
+        root = self.step_dir(step)
+        mpath = os.path.join(root, MANIFEST)
+        if not os.path.isfile(mpath):
+            raise CheckpointError(f"checkpoint {root} is incomplete: no {MANIFEST} (the save was interrupted?)")
+        try:
+            with open(mpath) as f:
+                manifest = json.load(f)
+        except (OSError, ValueError) as err:
+            raise CheckpointError(f"checkpoint {root} is corrupted: unreadable {MANIFEST} ({err})") from err
+        for rel, meta in manifest["files"].items():
+            p = os.path.join(root, rel)
+            if not os.path.isfile(p):
+                raise CheckpointError(f"checkpoint {root} is incomplete: missing file {rel}")
+            size = os.path.getsize(p)
+            if size != meta["size"]:
+                raise CheckpointError(f"checkpoint {root} is truncated or corrupted: {rel} has {size} bytes, "
+                                      f"expected {meta['size']}")
+            if meta["sha256"] is not None and _sha256(p) != meta["sha256"]:
+                raise CheckpointError(f"checkpoint {root} is corrupted: checksum mismatch in {rel}")
+
+    def _resolve_step(self, step: int | None) -> int:
+        step = self.latest_step() if step is None else int(step)
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        if step not in self.steps():
+            raise CheckpointError(f"no checkpoint at step {step} in {self.directory}; have {self.steps()}")
+        return step
+
+    def read_config(self, step: int | None = None) -> dict:
+        step = self._resolve_step(step)
+        self.verify(step)
+        try:
+            return self._mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
+        except Exception as err:  # noqa: BLE001 - any Orbax failure means an unreadable checkpoint
+            raise CheckpointError(f"checkpoint {self.step_dir(step)}: cannot read config ({err})") from err
+
+    def _restore_item(self, step: int, name: str, target: Any) -> Any:
+        abstract = jax.tree.map(_abstract, target)
+        try:
+            out = self._mngr.restore(step, args=ocp.args.Composite(**{name: ocp.args.StandardRestore(abstract)}))
+        except Exception as err:  # noqa: BLE001
+            raise CheckpointError(f"checkpoint {self.step_dir(step)}: cannot restore {name!r} "
+                                  f"(corrupted, or saved by a run with other shapes): {type(err).__name__}: "
+                                  f"{str(err).splitlines()[0] if str(err) else ''}") from err
+        return out[name]
+
+    def restore(self, target: Any, step: int | None = None, config: dict | None = None,
+                ignore: tuple[str, ...] = ()) -> tuple[Any, dict, int]:
+        """``(state, saved_config, step)``; ``target`` gives the tree structure, shapes and dtypes
+        (arrays or ``jax.ShapeDtypeStruct``). With ``config``, fields other than ``ignore`` must match
+        the saved config."""
+        step = self._resolve_step(step)
+        saved = self.read_config(step)
+        if config is not None:
+            diff = _config_diff(_json_roundtrip(config), saved, ignore)
+            if diff:
+                raise CheckpointError(f"checkpoint {self.step_dir(step)} was saved with another config "
+                                      f"({'; '.join(diff)}); use another run_dir or --no-resume")
+        return self._restore_item(step, "state", target), saved, step
+
+    def restore_policy(self, target: Any, step: int | None = None) -> tuple[Any, int]:
+        step = self._resolve_step(step)
+        self.verify(step)
+        return self._restore_item(step, "policy", target), step
+
+    def close(self) -> None:
+        self._mngr.close()
+
+
+def _abstract(x):
+    if isinstance(x, jax.ShapeDtypeStruct):
+        if getattr(x, "sharding", None) is None:
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+        return x
+    return ocp.utils.to_shape_dtype_struct(x)
+
+
+def _config_diff(new: dict, old: dict, ignore: tuple[str, ...], prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(new) | set(old)):
+        if not prefix and k in ignore:
+            continue
+        a, b = new.get(k), old.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_diff(a, b, (), prefix + k + ".")
+        elif a != b:
+            out.append(f"{prefix}{k}: saved {b!r}, now {a!r}")
+    return out

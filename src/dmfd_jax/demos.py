@@ -1,0 +1,290 @@
+"""Expert demonstration datasets: generation, storage, validation, and RSI references.
+
+    env, params = make("cloth_fold_diag", num_envs=16, obs_mode="image")
+    data = generate(env, params, jax.random.key(0), episodes=1000)   # the task's expert
+    save(data, "data/demos/cloth_fold_diag_image_1000")              # .npz + .json manifest
+    data = load("data/demos/cloth_fold_diag_image_1000", env=env)    # validated
+    params = with_demos(params, data)                                # RSI + imitation reward on
+
+A dataset holds J full-horizon episodes (T = env horizon steps each):
+
+==================  ======================  ===============================================
+array               shape, dtype            meaning
+==================  ======================  ===============================================
+obs                 [J, T+1, D] float32     reduced states o_0 .. o_T (next = obs[:, 1:])
+images              [J, T+1, S, S, 3] uint8 image observations (image datasets only)
+actions             [J, T, A] float32       expert actions in [-1, 1]
+rewards             [J, T] float32          env rewards, scaled (reward_scale x p; no IR)
+terminated          [J, T] bool             never set by these tasks
+truncated           [J, T] bool             True at the last step
+performance         [J, T] float32          p(s_{t+1})
+normalized_perf     [J, T] float32          p_hat(s_{t+1})
+particle_q          [J, T, N, 3] float32    simulator state before action t (RSI)
+particle_qd         [J, T, N, 3] float32    its velocities
+picker_q            [J, T, P, 3] float32    picker centres
+held                [J, T, P] int32         held particle per picker (-1 none)
+inv_mass            [J, N] float32          inverse masses (constant in an episode)
+model.<field>       [J, ...]                the episode's per-env static simulator data
+==================  ======================  ===============================================
+
+Rewards are stored as the env returns them (x reward_scale), unlike the reference, whose
+demos were recorded at scale 1 and mixed with x50 online rewards (reference_setup.md 7).
+
+The manifest (JSON, no pickle anywhere) records the format version, the env's hash (its spec
+with the actual horizon and grid), episode count, horizon, observation mode, and each array's
+shape, dtype and sha256. :func:`load` raises :class:`DatasetError` with a clear message for
+a mismatched env, a truncated or a corrupted file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .sim import Model
+from .tasks.base import Demos, EnvParams, TaskEnv
+from .tasks.spec import digest, spec_hash
+
+FORMAT_VERSION = 1
+STATE_KEYS = ("particle_q", "particle_qd", "picker_q", "held")
+
+
+class DatasetError(ValueError):
+    """A demonstration dataset that cannot be used: mismatched, truncated or corrupted."""
+
+
+def env_hash(env: TaskEnv) -> str:
+    """What a dataset must match: the spec (with the env's actual horizon) and the grid."""
+    spec = dataclasses.replace(env.spec, horizon=env.horizon)
+    return digest({"spec": spec_hash(spec), "grid": [env.task.nx, env.task.ny], "format": FORMAT_VERSION})
+
+
+@dataclasses.dataclass
+class Dataset:
+    """Host-side (NumPy) demonstration data; ``arrays`` as in the module docstring."""
+
+    arrays: dict[str, np.ndarray]
+    meta: dict
+
+    @property
+    def episodes(self) -> int:
+        return int(self.arrays["actions"].shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.arrays["actions"].shape[1])
+
+    @property
+    def final_normalized_performance(self) -> np.ndarray:
+        return self.arrays["normalized_perf"][:, -1]
+
+    def transitions(self) -> dict[str, np.ndarray]:
+        """Flat [J T, ...] transitions for a replay buffer: obs, action, reward, next_obs, done
+        (+ image / next_image for image datasets); ``done`` = terminated | truncated."""
+        a = self.arrays
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        out = {"obs": flat(a["obs"][:, :-1]), "action": flat(a["actions"]), "reward": flat(a["rewards"]),
+               "next_obs": flat(a["obs"][:, 1:]), "done": flat(a["terminated"] | a["truncated"]),
+               "terminated": flat(a["terminated"])}
+        if "images" in a:
+            out["image"] = flat(a["images"][:, :-1])
+            out["next_image"] = flat(a["images"][:, 1:])
+        return out
+
+
+# ------------------------------------------------------------------------------------------
+# Generation
+# ------------------------------------------------------------------------------------------
+
+
+def _rollout_fn(env: TaskEnv):
+    """jit(key, params) -> one batch of E expert episodes, time-major."""
+    expert = env.expert
+
+    @jax.jit
+    def rollout(key, params):
+        k_reset, k_run = jax.random.split(key)
+        state, ts = env.reset(k_reset, params)
+        es = expert.init(state, params)
+
+        def body(carry, k):
+            state, ts, es = carry
+            before = (state.sim, ts.obs)
+            es, action = expert.act(k, es, state, params)
+            state, ts = env.step(k, state, action, params)
+            rec = {"state": before[0], "obs": before[1], "action": action, "reward": ts.reward,
+                   "terminated": ts.terminated, "truncated": ts.truncated,
+                   "performance": ts.info["performance"], "normalized_perf": ts.info["normalized_performance"]}
+            return (state, ts, es), rec
+
+        (state, ts, _), rec = jax.lax.scan(body, (state, ts, es), jax.random.split(k_run, env.horizon))
+        return rec, ts.obs, state.model
+
+    return rollout
+
+
+def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None) -> Dataset:
+    """``episodes`` full-horizon expert episodes from bank resets, ``env.num_envs`` at a time.
+
+    ``progress(done, total, seconds)`` is called after each batch."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    rollout = _rollout_fn(env)
+    chunks: list[dict[str, np.ndarray]] = []
+    t0 = time.perf_counter()
+    done = 0
+    for k in jax.random.split(key, -(-episodes // env.num_envs)):
+        rec, last_obs, model = jax.device_get(rollout(k, params))
+        tm = lambda x: np.swapaxes(np.asarray(x), 0, 1)  # [T, E, ...] -> [E, T, ...]
+        c = {"obs": np.concatenate([tm(rec["obs"].state), np.asarray(last_obs.state)[:, None]], 1),
+             "actions": tm(rec["action"]), "rewards": tm(rec["reward"]),
+             "terminated": tm(rec["terminated"]), "truncated": tm(rec["truncated"]),
+             "performance": tm(rec["performance"]), "normalized_perf": tm(rec["normalized_perf"])}
+        if env.obs_mode == "image":
+            c["images"] = np.concatenate([tm(rec["obs"].image), np.asarray(last_obs.image)[:, None]], 1)
+        s = rec["state"]
+        for name in STATE_KEYS:
+            c[name] = tm(getattr(s, name))
+        c["inv_mass"] = np.asarray(s.inv_mass)[0]
+        for f in dataclasses.fields(Model):
+            if f.metadata.get("pytree_node", True):
+                c[f"model.{f.name}"] = np.asarray(getattr(model, f.name))
+        chunks.append(c)
+        done = min(episodes, done + env.num_envs)
+        if progress is not None:
+            progress(done, episodes, time.perf_counter() - t0)
+    arrays = {k: np.concatenate([c[k] for c in chunks], 0)[:episodes] for k in chunks[0]}
+    arrays["actions"] = arrays["actions"].astype(np.float32)
+    p_hat = arrays["normalized_perf"][:, -1]
+    meta = {"format_version": FORMAT_VERSION, "env": env.name, "task": env.spec.task, "env_hash": env_hash(env),
+            "obs_mode": env.obs_mode, "episodes": int(episodes), "horizon": env.horizon,
+            "grid": [env.task.nx, env.task.ny], "num_pickers": env.task.num_pickers,
+            "generated_s": round(time.perf_counter() - t0, 2),
+            "normalized_performance": summary(p_hat)}
+    return Dataset(arrays=arrays, meta=meta)
+
+
+def summary(x) -> dict:
+    """mean, std, median and quartiles (the paper's evaluation statistics)."""
+    x = np.asarray(x, np.float64)
+    return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
+            "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+
+
+# ------------------------------------------------------------------------------------------
+# Storage
+# ------------------------------------------------------------------------------------------
+
+
+def _paths(path) -> tuple[Path, Path]:
+    p = Path(path)
+    if p.suffix in (".npz", ".json"):
+        p = p.with_suffix("")
+    return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
+
+
+def _sha256(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).view(np.uint8).reshape(-1).data).hexdigest()
+
+
+def save(data: Dataset, path) -> tuple[Path, Path]:
+    """Write ``<path>.npz`` (uncompressed, no pickle) and ``<path>.json`` (the manifest)."""
+    npz, man = _paths(path)
+    npz.parent.mkdir(parents=True, exist_ok=True)
+    tmp = npz.with_name(npz.name + ".tmp.npz")
+    np.savez(tmp, **data.arrays)
+    os.replace(tmp, npz)
+    manifest = {**data.meta, "npz_bytes": npz.stat().st_size,
+                "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype), "sha256": _sha256(v)}
+                           for k, v in data.arrays.items()}}
+    man.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return npz, man
+
+
+def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
+    """Read a dataset; with ``env``, check that it was made for this env (spec, horizon, grid)
+    and has images if the env is in image mode. ``verify`` checks every array's sha256."""
+    npz, man = _paths(path)
+    try:
+        manifest = json.loads(man.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{man}: manifest not found (a dataset is <name>.npz + <name>.json)") from None
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{man}: corrupted manifest ({err})") from None
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{man}: format version {manifest.get('format_version')!r}, "
+                           f"this code reads {FORMAT_VERSION}")
+    if env is not None:
+        want = env_hash(env)
+        if manifest.get("env_hash") != want:
+            raise DatasetError(
+                f"{npz}: made for env {manifest.get('env')!r} (horizon {manifest.get('horizon')}, grid "
+                f"{manifest.get('grid')}, hash {str(manifest.get('env_hash'))[:12]}), not for this env "
+                f"{env.name!r} (horizon {env.horizon}, grid {[env.task.nx, env.task.ny]}, hash {want[:12]}): "
+                "regenerate it with experiments/experts.py")
+        if env.obs_mode == "image" and "images" not in manifest.get("arrays", {}):
+            raise DatasetError(f"{npz}: a state-mode dataset has no images; the env is in image mode")
+    if not npz.exists():
+        raise DatasetError(f"{npz}: data file not found")
+    size = npz.stat().st_size
+    if "npz_bytes" in manifest and size != manifest["npz_bytes"]:
+        raise DatasetError(f"{npz}: truncated or overwritten: {size} bytes, the manifest says {manifest['npz_bytes']}")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
+        raise DatasetError(f"{npz}: truncated or corrupted ({type(err).__name__}: {err})") from None
+    want_arrays = manifest.get("arrays", {})
+    if set(arrays) != set(want_arrays):
+        raise DatasetError(f"{npz}: holds arrays {sorted(arrays)}, the manifest lists {sorted(want_arrays)}")
+    for k, v in arrays.items():
+        w = want_arrays[k]
+        if list(v.shape) != w["shape"] or str(v.dtype) != w["dtype"]:
+            raise DatasetError(f"{npz}: array {k} is {v.dtype}{list(v.shape)}, the manifest says "
+                               f"{w['dtype']}{w['shape']}")
+        if verify and _sha256(v) != w["sha256"]:
+            raise DatasetError(f"{npz}: array {k} is corrupted (sha256 mismatch)")
+    meta = {k: v for k, v in manifest.items() if k not in ("arrays", "npz_bytes")}
+    return Dataset(arrays=arrays, meta=meta)
+
+
+# ------------------------------------------------------------------------------------------
+# RSI references
+# ------------------------------------------------------------------------------------------
+
+
+def rsi_demos(data: Dataset, max_episodes: int | None = None, nx: int | None = None,
+              ny: int | None = None) -> Demos:
+    """The :class:`~dmfd_jax.tasks.base.Demos` pytree (device arrays) of a dataset, optionally
+    only its first ``max_episodes`` episodes (RSI states are [J, T, N, 3] x 2: a large dataset
+    may not fit next to a replay buffer)."""
+    a = data.arrays
+    j = data.episodes if max_episodes is None else min(int(max_episodes), data.episodes)
+    nx, ny = (nx, ny) if nx is not None else tuple(data.meta["grid"])
+    model = Model(**{k.split(".", 1)[1]: jnp.asarray(v[:j]) for k, v in a.items() if k.startswith("model.")},
+                  nx=int(nx), ny=int(ny))
+    return Demos(particle_q=jnp.asarray(a["particle_q"][:j]), particle_qd=jnp.asarray(a["particle_qd"][:j]),
+                 inv_mass=jnp.asarray(a["inv_mass"][:j]), picker_q=jnp.asarray(a["picker_q"][:j]),
+                 held=jnp.asarray(a["held"][:j]), model=model, obs=jnp.asarray(a["obs"][:j]))
+
+
+def with_demos(params: EnvParams, data: Dataset, max_episodes: int | None = None,
+               env: TaskEnv | None = None) -> EnvParams:
+    """``params`` with RSI references from ``data`` (checked against ``env`` when given)."""
+    if env is not None and data.meta.get("env_hash") != env_hash(env):
+        raise DatasetError(f"dataset for {data.meta.get('env')!r} (horizon {data.meta.get('horizon')}) does not "
+                           f"match env {env.name!r} (horizon {env.horizon})")
+    return params.replace(demos=rsi_demos(data, max_episodes))
+
+
+__all__ = ["FORMAT_VERSION", "Dataset", "DatasetError", "env_hash", "generate", "load", "rsi_demos", "save",
+           "summary", "with_demos"]

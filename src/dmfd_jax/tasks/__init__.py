@@ -1,0 +1,100 @@
+"""The four DMfD tasks, registered with :func:`dmfd_jax.env.make` from the specs in ``envs/``.
+
+    env, params = make("cloth_fold_diag", num_envs=16, obs_mode="image", horizon=75)
+
+Every ``envs/<name>.toml`` (``$DMFD_ENVS`` overrides the directory) is one environment; its
+``task`` field picks the implementation:
+
+=====================  ==================================  ==========================
+implementation         environments                        reference (SoftGym/DMfD)
+=====================  ==================================  ==========================
+``straighten_rope``    straighten_rope                     RopeFlatten
+``cloth_fold``         cloth_fold                          ClothFold
+``cloth_fold_diag``    cloth_fold_diag_pinned,             ClothFoldRobot,
+                       cloth_fold_diag (= _unpinned)       ClothFoldRobotHard
+=====================  ==================================  ==========================
+
+``make(name, num_envs=1, obs_mode="state", horizon=None, bank_size=None, cache_dir=None,
+backend="warp", overrides=None)`` returns ``(env, params)``: a :class:`~.base.TaskEnv` and its
+:class:`~.base.EnvParams` (the initial-state bank, the RSI demos once attached, reward scale and
+RSI probability). ``horizon`` defaults to the spec's (75; the reference code's cloth tasks use
+100). ``overrides`` replaces spec fields by dotted name, e.g. ``{"object.resolution": 16}``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+
+import jax.numpy as jnp
+
+from .. import env as _env
+from . import bank as _bank
+from .base import Bank, Demos, EnvParams, EnvState, Expert, Task, TaskEnv
+from .cloth_fold import ClothFold
+from .cloth_fold_diag import ClothFoldDiagonal
+from .spec import SpecError, TaskSpec, load, override, spec_hash
+from .straighten_rope import StraightenRope
+
+TASKS: dict[str, type[Task]] = {t.kind: t for t in (StraightenRope, ClothFold, ClothFoldDiagonal)}
+OBJECT_TYPES = {k: t.Object for k, t in TASKS.items()}
+
+
+def envs_dir() -> Path:
+    """The spec directory: ``$DMFD_ENVS`` or the repository's ``envs/``."""
+    env = os.environ.get("DMFD_ENVS")
+    return Path(env) if env else Path(__file__).resolve().parents[3] / "envs"
+
+
+@functools.cache
+def _specs(directory: str) -> dict[str, TaskSpec]:
+    d = Path(directory)
+    if not d.is_dir():
+        raise FileNotFoundError(f"environment spec directory {d} not found (set DMFD_ENVS)")
+    return {p.stem: load(p, OBJECT_TYPES) for p in sorted(d.glob("*.toml"))}
+
+
+def specs() -> dict[str, TaskSpec]:
+    """All environment specs by name (validated; a bad file raises SpecError naming the field)."""
+    return _specs(str(envs_dir()))
+
+
+def get_spec(name: str) -> TaskSpec:
+    all_specs = specs()
+    for spec in all_specs.values():
+        if name == spec.name or name in spec.aliases:
+            return spec
+    valid = sorted(set(all_specs) | {a for s in all_specs.values() for a in s.aliases})
+    raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(valid)}")
+
+
+def make_task(spec: TaskSpec) -> Task:
+    return TASKS[spec.task](spec)
+
+
+def make_env(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon: int | None = None,
+             bank_size: int | None = None, cache_dir=None, backend: str = "warp", overrides=None,
+             verbose: bool = False):
+    """(env, params) for a spec; the bank is loaded from the cache or generated there."""
+    if isinstance(spec, str):
+        spec = get_spec(spec)
+    spec = override(spec, overrides or {})
+    task = make_task(spec)
+    env = TaskEnv(task=task, num_envs=int(num_envs), obs_mode=obs_mode,
+                  horizon=int(spec.horizon if horizon is None else horizon), backend=backend)
+    bank = _bank.load_or_generate(task, bank_size, cache_dir, backend=backend, verbose=verbose)
+    params = EnvParams(bank=bank, demos=None, reward_scale=jnp.float32(spec.reward_scale),
+                       rsi_prob=jnp.float32(spec.rsi_prob[obs_mode]))
+    return env, params
+
+
+def register_all() -> None:
+    for name, spec in specs().items():
+        _env.register(name, functools.partial(make_env, spec), aliases=spec.aliases)
+
+
+register_all()
+
+__all__ = ["TASKS", "Bank", "Demos", "EnvParams", "EnvState", "Expert", "SpecError", "Task", "TaskEnv",
+           "TaskSpec", "envs_dir", "get_spec", "make_env", "make_task", "spec_hash", "specs"]

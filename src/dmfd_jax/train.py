@@ -1,0 +1,629 @@
+"""DMfD trainer: PureJaxRL's shape (everything on device, vmapped over seeds) with Brax's outer loop
+(log, evaluate and checkpoint between jitted chunks).
+
+    train = make_train(config, env, params, demos)          # pure functions, nothing compiled yet
+    runner = jax.jit(jax.vmap(train.init, (0, None, None)))(seed_keys, params, demos)
+    chunk = jax.jit(jax.vmap(train.train_chunk, (0, None)), donate_argnums=0)
+    runner, metrics = chunk(runner, params)                  # chunk_env_steps env steps per seed
+    result = jax.vmap(train.evaluate, (0, 0, None))(runner, eval_keys, params)
+
+Env params and demos are explicit arguments (not closures), so large arrays (RSI banks, demo
+images) are never baked into the compiled program as constants; ``in_axes=None`` shares them across
+seeds. :func:`train` is the outer Python loop.
+
+One *iteration* = every one of ``num_envs`` envs takes one step (the transitions go to the buffer,
+finished envs are reset, with RSI where a Bernoulli(rsi_prob) draw says so), then
+``updates_per_step * num_envs`` gradient updates. The paper's "collect 50 env steps, then do 50
+updates" is ``num_envs=50, updates_per_step=1``. A *chunk* is a ``lax.scan`` over
+``chunk_env_steps / num_envs`` iterations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from .agents.dmfd import (ALGOS, AgentConfig, AgentState, agent_augments, check_agent_config, make_agent,
+                          resolve_agent_config)
+from .buffer import BufferState, Transition, make_buffer
+from .env import TimeStep
+
+PROBE_ENVS = ("probe", "probe_state")  # accepted until the real tasks land (probe_state: state-only)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """DMfD / AWAC / SAC / SAC-LfD training run (defaults: the paper's protocol).
+    Fields left ``None`` take the ALGO preset's or the observation mode's value."""
+
+    env: str = "probe"
+    """Environment name (dmfd_jax.env.make lists the valid ones; 'probe' / 'probe_state' are test envs)."""
+    budget: str = "auto"
+    """'paper' (the paper's protocol: 3M state / 1M image steps, 8000 demos, 1024-wide nets), 'cpu' (a
+    run that finishes in minutes on 2 CPU cores: 256-wide nets, few demos and steps; see CPU_BUDGET), or
+    'auto' (paper on a GPU, cpu otherwise). Fields set explicitly win over the budget."""
+    algo: str = "dmfd"
+    """Algorithm preset: dmfd, awac, sac, sac_lfd, bc, sac_bc, sac_drq or sac_curl (dmfd_jax.agents.dmfd.ALGOS)."""
+    obs_mode: str = "state"
+    """Observation mode: 'state' (reduced state) or 'image' (actor: image; critics: image + state)."""
+    total_env_steps: int | None = None
+    """Env steps per seed (None: 3M state, 1M image as in the paper). Rounded up to whole chunks."""
+    num_envs: int = 50
+    """Parallel envs; every iteration steps each once, then does updates_per_step * num_envs updates."""
+    updates_per_step: float = 1.0
+    """Gradient updates per env step (UTD ratio; the reference does 1)."""
+    chunk_env_steps: int = 5000
+    """Env steps per jitted chunk (per seed); logging, evaluation and checkpoints happen between chunks."""
+    num_seeds: int = 1
+    """Independent seeds trained in one vmapped program."""
+    seed: int = 0
+    """Base random seed (seed i of the run uses split(PRNGKey(seed), num_seeds)[i])."""
+    horizon: int | None = None
+    """Episode horizon passed to the env factory (None: the env's default, 75 in the paper)."""
+    rsi_prob: float | None = None
+    """Probability that a finished training episode restarts by RSI (None: preset; dmfd 0.2 state / 0.3 image)."""
+    use_demos: bool | None = None
+    """Pre-fill the buffer with demonstrations (None: preset; all but sac)."""
+    demo_episodes: int | None = None
+    """Expert episodes to generate when no demos_path is given (None: 8000 as the paper, or the budget's)."""
+    demos_path: str | None = None
+    """An .npz of demonstration transitions (dmfd_jax.train.save_demos format) instead of generating them."""
+    buffer_capacity: int | None = None
+    """Replay capacity in transitions (None: 2M state, 600k image as in the reference)."""
+    protect_demos: bool = False
+    """Never overwrite demo rows (the reference's FIFO overwrites them, oldest first)."""
+    crop_pad: int = 2
+    """Random-shift augmentation of images at sample time: replicate-pad by this and crop back (0 = off)."""
+    per_sample_crop: bool = False
+    """One crop offset per sample instead of one per batch (the reference: one per batch)."""
+    eval_every: int = 10_000
+    """Evaluate (deterministic actions, p_hat at the horizon) every this many env steps (0 = only at the end)."""
+    eval_episodes: int = 10
+    """Episodes per seed in each evaluation (the reference validates on 10)."""
+    checkpoint_every: int = 100_000
+    """Checkpoint every this many env steps (0 = only at the end)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept (older ones are deleted)."""
+    run_dir: str | None = None
+    """Output folder for logs, checkpoints and plots (None: runs/<env>_<obs_mode>_<algo>_seed<seed>)."""
+    resume: bool = True
+    """Resume from the last checkpoint in run_dir when there is one."""
+    progress: bool = True
+    """Show a progress bar with rate and ETA."""
+    tensorboard: bool = True
+    """Write TensorBoard events when tensorboardX is installed."""
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    """Agent hyper-parameters."""
+
+
+# Fields that may change between a run and its resumption (they do not shape the runner state).
+RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
+                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes")
+
+
+# Valid placeholder values of the resumable fields (the memo key of the compiled programs ignores them).
+_NEUTRAL = dict(total_env_steps=1, eval_every=0, eval_episodes=1, checkpoint_every=0, keep_checkpoints=1,
+                run_dir="", resume=False, progress=False, tensorboard=False, demos_path=None, demo_episodes=0)
+assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
+
+
+# The 'cpu' budget: what fits ~10 minutes on a 2-core machine and still visibly learns. Only fields
+# left at None (and the agent width, see TrainConfig.budget) are filled from it.
+CPU_BUDGET = dict(total_env_steps_state=6_000, total_env_steps_image=3_000, demo_episodes=64,
+                  hidden_dim=256, eval_every=1_000, chunk_env_steps=500, num_envs=20)
+
+
+def resolve_budget(budget: str) -> str:
+    if budget not in ("auto", "paper", "cpu"):
+        raise ValueError(f"budget must be 'auto', 'paper' or 'cpu', got {budget!r}")
+    if budget == "auto":
+        return "paper" if jax.default_backend() == "gpu" else "cpu"
+    return budget
+
+
+def apply_budget(config: TrainConfig) -> TrainConfig:
+    """Fill the budget's values into fields the user left unset (None, or at their paper default)."""
+    budget = resolve_budget(config.budget)
+    if budget == "paper":
+        return dataclasses.replace(config, budget=budget)
+    image = config.obs_mode == "image"
+    b = CPU_BUDGET
+    fill: dict[str, Any] = {"budget": budget}
+    if config.total_env_steps is None:
+        fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
+    if config.demo_episodes is None:
+        fill["demo_episodes"] = b["demo_episodes"]
+    defaults = TrainConfig()
+    for name in ("eval_every", "chunk_env_steps", "num_envs"):
+        if getattr(config, name) == getattr(defaults, name):
+            fill[name] = b[name]
+    if config.agent.hidden_dim == AgentConfig().hidden_dim:
+        fill["agent"] = dataclasses.replace(config.agent, hidden_dim=b["hidden_dim"])
+    return dataclasses.replace(config, **fill)
+
+
+def resolve_config(config: TrainConfig) -> TrainConfig:
+    """Validate names and fill every ``None`` from the budget, the ALGO preset and the observation
+    mode. Raises ValueError with one line on a bad setting (before anything is compiled)."""
+    config = apply_budget(config)
+    if config.algo not in ALGOS:
+        raise ValueError(f"unknown ALGO {config.algo!r}; valid: {', '.join(ALGOS)}")
+    if config.obs_mode not in ("state", "image"):
+        raise ValueError(f"obs_mode must be 'state' or 'image', got {config.obs_mode!r}")
+    preset = ALGOS[config.algo]
+    image = config.obs_mode == "image"
+    if preset.image_only and not image:
+        raise ValueError(f"ALGO {config.algo!r} is an image method: it needs obs_mode 'image'")
+    fill: dict[str, Any] = {}
+    if preset.demo_only:  # BC samples the demo rows only: keep them at the front of the buffer
+        fill["protect_demos"] = True
+    if config.total_env_steps is None:
+        fill["total_env_steps"] = 1_000_000 if image else 3_000_000
+    if config.rsi_prob is None:
+        fill["rsi_prob"] = (0.3 if image else 0.2) if preset.rsi else 0.0
+    if config.use_demos is None:
+        fill["use_demos"] = preset.use_demos
+    if config.buffer_capacity is None:
+        fill["buffer_capacity"] = 600_000 if image else 2_000_000
+    if config.demo_episodes is None:
+        fill["demo_episodes"] = 8000
+    if config.run_dir is None:
+        fill["run_dir"] = f"runs/{config.env}_{config.obs_mode}_{config.algo}_seed{config.seed}"
+    fill["agent"] = resolve_agent_config(config.agent, config.algo)
+    c = dataclasses.replace(config, **fill)
+    check_config(c)
+    return c
+
+
+def check_config(c: TrainConfig) -> None:
+    if c.total_env_steps <= 0:
+        raise ValueError(f"total_env_steps must be > 0, got {c.total_env_steps}")
+    for name in ("num_envs", "num_seeds", "chunk_env_steps", "buffer_capacity", "eval_episodes",
+                 "keep_checkpoints"):
+        if getattr(c, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
+    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes"):
+        if getattr(c, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
+    if c.chunk_env_steps % c.num_envs:
+        raise ValueError(f"chunk_env_steps ({c.chunk_env_steps}) must be a multiple of num_envs ({c.num_envs})")
+    u = c.updates_per_step * c.num_envs
+    if c.updates_per_step < 0 or abs(u - round(u)) > 1e-9:
+        raise ValueError(f"updates_per_step * num_envs must be a non-negative integer, got {u}")
+    if not 0.0 <= c.rsi_prob <= 1.0:
+        raise ValueError(f"rsi_prob must be in [0, 1], got {c.rsi_prob}")
+    if c.rsi_prob > 0 and not c.use_demos:
+        raise ValueError("RSI (rsi_prob > 0) restarts from demo states: it needs use_demos")
+    if (ALGOS[c.algo].demo_only or c.agent.bc_pretrain_steps > 0) and not c.use_demos:
+        raise ValueError(f"ALGO {c.algo!r} learns from demonstrations: it needs use_demos")
+    check_agent_config(c.agent)
+
+
+def num_chunks(c: TrainConfig) -> int:
+    return math.ceil(c.total_env_steps / c.chunk_env_steps)
+
+
+def config_to_dict(c: TrainConfig) -> dict:
+    return dataclasses.asdict(c)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    agent = AgentConfig(**d.pop("agent"))
+    return TrainConfig(agent=agent, **d)
+
+
+# ------------------------------------------------------------------------------------------------
+@struct.dataclass
+class RunnerState:
+    """Everything one seed's training carries between iterations (all device arrays).
+
+    key: [2] uint32; env_steps: [] int32 env steps taken (this seed); ep_return: [E] float32 return of
+    the running episodes; rsi_episode: [E] bool the running episode was started by RSI."""
+
+    agent: AgentState
+    buffer: BufferState
+    env_state: Any
+    timestep: TimeStep
+    key: jnp.ndarray
+    env_steps: jnp.ndarray
+    ep_return: jnp.ndarray
+    rsi_episode: jnp.ndarray
+
+
+class Train(NamedTuple):
+    init: Any  # (key, params, demos) -> RunnerState
+    train_chunk: Any  # (runner, params) -> (runner, metrics: dict of [] float32)
+    evaluate: Any  # (runner, key, params) -> {"normalized_performance": [E_eval], "return": [E_eval]}
+    agent: Any
+    config: TrainConfig
+
+
+def rsi_mask(key, done: jnp.ndarray, prob: float) -> jnp.ndarray:
+    """Bernoulli(prob) per env, only where the episode finished. done: [E] bool -> [E] bool."""
+    return done & jax.random.bernoulli(key, prob, done.shape)
+
+
+def evaluate_policy(env, params, policy, key) -> dict:
+    """Run ``env.num_envs`` episodes from fresh resets (no RSI) for ``env.horizon`` steps under
+    ``policy(obs, key) -> action``; p_hat and the return at the horizon, each [E]."""
+    k0, key = jax.random.split(key)
+    state, ts = env.reset(k0, params)
+
+    def body(carry, k):
+        state, ts, ret = carry
+        ka, ks = jax.random.split(k)
+        state, ts = env.step(ks, state, jnp.clip(policy(ts.obs, ka), -1.0, 1.0), params)
+        return (state, ts, ret + ts.reward), None
+
+    (state, ts, ret), _ = jax.lax.scan(body, (state, ts, jnp.zeros(env.num_envs)), jax.random.split(key, env.horizon))
+    return {"normalized_performance": ts.info["normalized_performance"], "return": ret}
+
+
+def check_demos(demos: Transition, env) -> None:
+    """Shape checks of a demo set against the env (one-line ValueError)."""
+    if demos is None:
+        return
+    if demos.action.ndim != 2 or demos.action.shape[1] != env.action_dim:
+        raise ValueError(f"demos: action shape {demos.action.shape} does not match action_dim {env.action_dim}")
+    if demos.obs.state.shape[1:] != (env.state_dim,):
+        raise ValueError(f"demos: state shape {demos.obs.state.shape[1:]} does not match state_dim {env.state_dim}")
+    if (env.obs_mode == "image") != (demos.obs.image is not None):
+        raise ValueError(f"demos: image observations {'missing' if env.obs_mode == 'image' else 'present'} "
+                         f"for obs_mode {env.obs_mode!r}")
+
+
+def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_env=None, check: bool = True
+               ) -> Train:
+    """Pure ``init`` / ``train_chunk`` / ``evaluate`` for one seed (vmap them over seeds).
+    ``config`` must be resolved; ``params`` and ``demos`` are used here for checks only."""
+    c = config
+    check_config(c)
+    if env.num_envs != c.num_envs:
+        raise ValueError(f"env has num_envs={env.num_envs}, config says {c.num_envs}")
+    if env.obs_mode != c.obs_mode:
+        raise ValueError(f"env has obs_mode={env.obs_mode!r}, config says {c.obs_mode!r}")
+    if c.use_demos and check:
+        if demos is None:
+            raise ValueError(f"ALGO {c.algo!r} pre-fills the buffer with demos, but none were given")
+        check_demos(demos, env)
+    eval_env = env if eval_env is None else eval_env
+    agent = make_agent(c.agent, env.action_dim, c.obs_mode == "image")
+    # DrQ / CURL draw their own views of the raw images inside the update
+    buffer = make_buffer(c.buffer_capacity, protect_demos=c.protect_demos,
+                         crop_pad=0 if agent_augments(c.agent) else c.crop_pad, per_sample_crop=c.per_sample_crop)
+    demo_only = ALGOS[c.algo].demo_only
+    iterations = c.chunk_env_steps // c.num_envs
+    num_updates = int(round(c.updates_per_step * c.num_envs))
+    batch_size = c.agent.batch_size
+    e = c.num_envs
+
+    def init(key, params, demos) -> RunnerState:
+        k_agent, k_env, key = jax.random.split(key, 3)
+        env_state, ts = env.reset(k_env, params)
+        row = lambda x: x[0]  # noqa: E731
+        obs_row = jax.tree.map(row, ts.obs)
+        example = Transition(obs=obs_row, action=jnp.zeros(env.action_dim, jnp.float32),
+                             reward=jnp.zeros((), jnp.float32), next_obs=obs_row,
+                             terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool),
+                             is_demo=jnp.zeros((), bool))
+        demo_rows = None
+        if c.use_demos:
+            demo_rows = demos.replace(is_demo=jnp.ones_like(demos.is_demo, dtype=bool))
+        buf = buffer.init(example, demo_rows)
+        agent_state = agent.init(k_agent, jax.tree.map(lambda x: x[:1], ts.obs))
+        if c.agent.bc_pretrain_steps > 0:  # SAC-BC: the actor starts from a BC fit of the demos
+            from .agents.baselines import bc_pretrain
+
+            agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
+        return RunnerState(agent=agent_state, buffer=buf, env_state=env_state, timestep=ts, key=key,
+                           env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(e, jnp.float32),
+                           rsi_episode=jnp.zeros(e, bool))
+
+    def _updates(agent_state, buf, key):
+        """``num_updates`` gradient steps; the buffer is read-only here (closed over, not carried)."""
+
+        # BC: the filled part seen by sample() is the protected demo rows (online rows are never drawn)
+        src = buf.replace(size=buf.protected) if demo_only else buf
+
+        def step(agent_state, key):
+            k_sample, k_update = jax.random.split(key)
+            batch = buffer.sample(src, k_sample, batch_size)
+            return agent.update(agent_state, batch, k_update)
+
+        agent_state, m = jax.lax.scan(step, agent_state, jax.random.split(key, num_updates))
+        return agent_state, jax.tree.map(jnp.mean, m)
+
+    def _iteration(runner: RunnerState, params):
+        key, k_act, k_step, k_rsi, k_reset, k_upd = jax.random.split(runner.key, 6)
+        ts = runner.timestep
+
+        # STEP ENV
+        action = jnp.clip(agent.act(runner.agent.actor_params, ts.obs, k_act), -1.0, 1.0)
+        env_state, ts_next = env.step(k_step, runner.env_state, action, params)
+        transition = Transition(obs=ts.obs, action=action, reward=ts_next.reward, next_obs=ts_next.obs,
+                                terminated=ts_next.terminated, truncated=ts_next.truncated,
+                                is_demo=jnp.zeros(e, bool))
+        buf = buffer.add(runner.buffer, transition)
+
+        # EPISODE STATISTICS (before the reset replaces the finished envs; RSI episodes apart:
+        # they start mid-demo, so their return and p_hat are not comparable)
+        done = ts_next.done
+        ep_return = runner.ep_return + ts_next.reward
+        donef = done.astype(jnp.float32)
+        plain = (done & ~runner.rsi_episode).astype(jnp.float32)
+        stats = dict(episodes=jnp.sum(donef), plain_episodes=jnp.sum(plain),
+                     episode_return_sum=jnp.sum(ep_return * plain),
+                     episode_phat_sum=jnp.sum(ts_next.info["normalized_performance"] * plain))
+
+        # RESET FINISHED ENVS (RSI where the Bernoulli mask says so)
+        mask = rsi_mask(k_rsi, done, c.rsi_prob)
+        env_state, ts_new = env.reset_where(k_reset, env_state, ts_next, params, mask if c.rsi_prob > 0 else None)
+        stats["rsi_resets"] = jnp.sum(mask.astype(jnp.float32))
+
+        # UPDATE NETWORK
+        agent_state, upd_metrics = runner.agent, {}
+        if num_updates > 0:
+            agent_state, upd_metrics = _updates(agent_state, buf, k_upd)
+
+        runner = RunnerState(agent=agent_state, buffer=buf, env_state=env_state, timestep=ts_new, key=key,
+                             env_steps=runner.env_steps + e, ep_return=jnp.where(done, 0.0, ep_return),
+                             rsi_episode=jnp.where(done, mask, runner.rsi_episode))
+        return runner, (upd_metrics, stats)
+
+    def train_chunk(runner: RunnerState, params):
+        runner, (m, stats) = jax.lax.scan(lambda r, _: _iteration(r, params), runner, None, iterations)
+        metrics = jax.tree.map(jnp.mean, m)
+        n = jnp.sum(stats["episodes"])
+        n_plain = jnp.maximum(jnp.sum(stats["plain_episodes"]), 1.0)
+        metrics.update(episodes=n, train_return=jnp.sum(stats["episode_return_sum"]) / n_plain,
+                       train_normalized_performance=jnp.sum(stats["episode_phat_sum"]) / n_plain,
+                       rsi_fraction=jnp.sum(stats["rsi_resets"]) / jnp.maximum(n, 1.0),
+                       buffer_size=runner.buffer.size.astype(jnp.float32),
+                       demo_fraction=jnp.sum(runner.buffer.data.is_demo.astype(jnp.float32))
+                       / jnp.maximum(runner.buffer.size, 1),
+                       env_steps=runner.env_steps.astype(jnp.float32))
+        return runner, metrics
+
+    def evaluate(runner: RunnerState, key, params):
+        policy = lambda obs, k: agent.act(runner.agent.actor_params, obs)  # noqa: E731  (deterministic: mean)
+        return evaluate_policy(eval_env, params, policy, key)
+
+    return Train(init=init, train_chunk=train_chunk, evaluate=evaluate, agent=agent, config=c)
+
+
+# ------------------------------------------------------------------------------------------------
+def seed_keys(config: TrainConfig) -> jnp.ndarray:
+    return jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+
+
+def eval_keys(config: TrainConfig, chunk: int) -> jnp.ndarray:
+    """Evaluation keys depend only on (seed, chunk): evaluating never perturbs training."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed + 7919), chunk), config.num_seeds)
+
+
+def episode_stats(values) -> dict:
+    """mean, std, median and quartiles of a set of p_hat values (the paper's protocol)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    q25, med, q75 = np.percentile(v, [25, 50, 75])
+    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(med), "q25": float(q25),
+            "q75": float(q75), "n": int(v.size)}
+
+
+class TrainResult(NamedTuple):
+    runner: RunnerState  # batched over seeds
+    history: list  # eval records
+    chunks_done: int
+    metrics: dict  # the last chunk's train metrics (mean over seeds)
+
+
+def jitted_train(config: TrainConfig, env, eval_env=None):
+    """``(init, train_chunk, evaluate)`` jitted and vmapped over seeds:
+
+    * ``init(seed_keys [S, 2], params, demos) -> runner [S, ...]``
+    * ``train_chunk(runner, params) -> (runner, metrics [S])`` (donates ``runner``)
+    * ``evaluate(runner, eval_keys [S, 2], params) -> {p_hat, return} [S, E_eval]``
+
+    Memoised on (config without its resumable fields, env[, eval_env]): a resumed or repeated run in
+    the same process reuses the compiled programs. ``train_chunk`` carries a retrace guard
+    (``chex.assert_max_traces(n=1)``): a second trace of the same program is a bug (it would
+    recompile the whole chunk)."""
+    key = dataclasses.replace(config, **_NEUTRAL)
+    init_v, chunk_v = _jitted_init_chunk(key, env)
+    return init_v, chunk_v, _jitted_eval(key, env, eval_env)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init_chunk(config: TrainConfig, env):
+    fns = make_train(config, env, None, None, None, check=False)
+    init_v = jax.jit(jax.vmap(fns.init, in_axes=(0, None, None)))
+    chunk = chex.assert_max_traces(fns.train_chunk, n=1)
+    chunk_v = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
+    return init_v, chunk_v
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_eval(config: TrainConfig, env, eval_env):
+    fns = make_train(config, env, None, None, eval_env, check=False)
+    return jax.jit(jax.vmap(fns.evaluate, in_axes=(0, 0, None)))
+
+
+def _host_scalars(tree) -> dict:
+    """Mean over seeds of every metric; per-seed values kept for p_hat."""
+    out = {}
+    for k, v in jax.device_get(tree).items():
+        v = np.asarray(v)
+        out[k] = float(v.mean())
+    return out
+
+
+def _crossed(prev_steps: int, steps: int, every: int) -> bool:
+    return every > 0 and steps // every > prev_steps // every
+
+
+def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_env=None, logger=None,
+          checkpointer=None, stop_after_chunks: int | None = None) -> TrainResult:
+    """The outer loop: init (or resume), then chunks; between chunks log, evaluate and checkpoint.
+    ``stop_after_chunks`` stops early (as an interruption would; used by the resume test)."""
+    c = config
+    demos_arg = demos if c.use_demos else None
+    make_train(c, env, params, demos_arg, eval_env)  # checks (cheap, before anything compiles)
+    init_v, chunk_v, eval_v = jitted_train(c, env, eval_env)
+    keys = seed_keys(c)
+    total_chunks = num_chunks(c)
+    start_chunk = 0
+    runner = None
+    if checkpointer is not None and c.resume and checkpointer.latest_step() is not None:
+        target = jax.eval_shape(init_v, keys, params, demos_arg)
+        runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c),
+                                                       ignore=RESUMABLE_FIELDS)
+        start_chunk = step // c.chunk_env_steps
+        if logger is not None:
+            logger.message(f"resumed from checkpoint at env step {step} ({checkpointer.directory})")
+    if runner is None:
+        runner = init_v(keys, params, demos_arg)
+    history: list = []
+    if logger is not None:
+        logger.start(total=total_chunks * c.chunk_env_steps, initial=start_chunk * c.chunk_env_steps)
+    t_last = time.perf_counter()
+    chunks_done = start_chunk
+    m: dict = {}
+    for chunk in range(start_chunk, total_chunks):
+        if stop_after_chunks is not None and chunks_done - start_chunk >= stop_after_chunks:
+            break
+        runner, metrics = chunk_v(runner, params)
+        chunks_done = chunk + 1
+        steps = chunks_done * c.chunk_env_steps
+        prev = steps - c.chunk_env_steps
+        m = _host_scalars(metrics)  # blocks until the chunk is done
+        dt = time.perf_counter() - t_last
+        t_last = time.perf_counter()
+        m["env_steps_per_s"] = c.chunk_env_steps * c.num_seeds / dt
+        m["updates_per_s"] = c.chunk_env_steps * c.updates_per_step * c.num_seeds / dt
+        last = chunks_done == total_chunks
+        if _crossed(prev, steps, c.eval_every) or last:
+            ev = jax.device_get(eval_v(runner, eval_keys(c, chunk), params))
+            phat = np.asarray(ev["normalized_performance"])  # [seeds, episodes]
+            rec = {"env_steps": steps, **{f"eval_{k}": v for k, v in episode_stats(phat).items()},
+                   "eval_return": float(np.mean(ev["return"])),
+                   "eval_seed_means": [float(x) for x in phat.mean(axis=1)]}
+            history.append(rec)
+            if logger is not None:
+                logger.log(steps, rec, kind="eval")
+        if logger is not None:
+            logger.log(steps, m, kind="train")
+            logger.advance(c.chunk_env_steps, m)
+        if checkpointer is not None and (_crossed(prev, steps, c.checkpoint_every) or last):
+            checkpointer.save(steps, runner, config_to_dict(c), policy=runner.agent.actor_params)
+    if logger is not None:
+        logger.finish()
+    return TrainResult(runner=runner, history=history, chunks_done=chunks_done, metrics=m)
+
+
+# ------------------------------------------------------------------------------------------------
+def save_demos(path: str, demos: Transition) -> None:
+    """Store demonstration transitions as an .npz (flat field names)."""
+    arrays = {"obs_state": demos.obs.state, "action": demos.action, "reward": demos.reward,
+              "next_obs_state": demos.next_obs.state, "terminated": demos.terminated,
+              "truncated": demos.truncated}
+    if demos.obs.image is not None:
+        arrays.update(obs_image=demos.obs.image, next_obs_image=demos.next_obs.image)
+    np.savez(path, **{k: np.asarray(v) for k, v in arrays.items()})
+
+
+def load_demos(path: str) -> Transition:
+    from .env import Observation
+
+    with np.load(path) as f:
+        d = {k: f[k] for k in f.files}
+    n = d["action"].shape[0]
+    nxt = Observation(state=d["next_obs_state"], image=d.get("next_obs_image"))
+    return Transition(obs=Observation(state=d["obs_state"], image=d.get("obs_image")), action=d["action"],
+                      reward=d["reward"], next_obs=nxt,
+                      terminated=d["terminated"].astype(bool), truncated=d["truncated"].astype(bool),
+                      is_demo=np.ones(n, bool))
+
+
+# ------------------------------------------------------------------------------------------------
+def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None):
+    """``(env, params)`` by name: the probe envs here, everything else through
+    :func:`dmfd_jax.env.make`. One-line ValueError for an unknown name or an unsupported obs_mode."""
+    if name in PROBE_ENVS:
+        from .agents.probe_env import make_probe
+
+        modes = ("state",) if name == "probe_state" else ("state", "image")
+        if obs_mode not in modes:
+            raise ValueError(f"env {name!r} has no {obs_mode!r} observations (supported: {', '.join(modes)})")
+        kw = {} if horizon is None else {"horizon": horizon}
+        return make_probe(num_envs, obs_mode, obs_modes=modes, **kw)
+    from . import env as env_lib
+
+    kw = {"num_envs": num_envs, "obs_mode": obs_mode}
+    if horizon is not None:
+        kw["horizon"] = horizon
+    try:
+        env, params = env_lib.make(name, **kw)
+    except ValueError as err:
+        msg = str(err).splitlines()[0] if str(err) else repr(err)
+        if msg.startswith("unknown environment"):
+            msg += ", " + ", ".join(PROBE_ENVS)
+        raise ValueError(msg) from err
+    modes = getattr(env, "obs_modes", None)
+    if modes is not None and obs_mode not in modes:
+        raise ValueError(f"env {name!r} has no {obs_mode!r} observations (supported: {', '.join(modes)})")
+    return env, params
+
+
+def get_demos(config: TrainConfig, env, params, key=None):
+    """``(demos, params)``: demo transitions for the buffer, and ``params`` with the RSI references.
+
+    * probe envs: ``config.demos_path`` (.npz of :func:`save_demos`) or ``demo_episodes`` generated
+      with ``env.expert_action``; the RSI bank is rebuilt from them.
+    * the real tasks: a :mod:`dmfd_jax.demos` dataset loaded from ``config.demos_path`` (checked
+      against the env) or generated with the task's expert; ``demos.with_demos`` adds RSI/IR.
+    ``(None, params)`` when the preset uses no demos."""
+    if not config.use_demos:
+        return None, params
+    key = jax.random.PRNGKey(config.seed + 104729) if key is None else key
+    if config.env in PROBE_ENVS:
+        from .agents.probe_env import collect_demos, rsi_bank_from_demos
+
+        if config.demos_path:
+            demos = load_demos(config.demos_path)
+        else:
+            demo_env = dataclasses.replace(env, num_envs=min(max(config.demo_episodes, 1), 256))
+            demos = jax.device_get(collect_demos(demo_env, params, key, max(config.demo_episodes, 1)))
+        check_demos(demos, env)
+        return demos, rsi_bank_from_demos(env, demos)
+    from . import demos as demos_lib
+
+    if config.demos_path:
+        data = demos_lib.load(config.demos_path, env=env)
+    else:
+        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1))
+    demos = transitions_from_dataset(data)
+    check_demos(demos, env)
+    return demos, demos_lib.with_demos(params, data, env=env)
+
+
+def transitions_from_dataset(data) -> Transition:
+    """Flat buffer rows [J T, ...] from a :class:`dmfd_jax.demos.Dataset` (episode order)."""
+    from .env import Observation
+
+    t = data.transitions()
+    n = t["action"].shape[0]
+    terminated = t["terminated"].astype(bool)
+    return Transition(obs=Observation(state=t["obs"], image=t.get("image")), action=t["action"].astype(np.float32),
+                      reward=t["reward"].astype(np.float32),
+                      next_obs=Observation(state=t["next_obs"], image=t.get("next_image")),
+                      terminated=terminated, truncated=t["done"].astype(bool) & ~terminated,
+                      is_demo=np.ones(n, bool))

@@ -1,0 +1,122 @@
+"""Demonstration datasets: generation contents, save/load round trip, and clear errors for
+mismatched, truncated or corrupted files; the experts CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dmfd_jax import demos
+from dmfd_jax import env as dmfd_env
+from dmfd_jax.demos import DatasetError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("banks")
+
+
+@pytest.fixture(scope="module")
+def rope(cache):
+    env, params = dmfd_env.make("straighten_rope", num_envs=2, horizon=5, bank_size=4, cache_dir=cache)
+    return env, params, demos.generate(env, params, jax.random.key(0), 3)  # 2 batches, trimmed to 3
+
+
+def test_dataset_contents(rope):
+    env, _, data = rope
+    a = data.arrays
+    assert data.episodes == 3 and data.horizon == 5
+    assert a["obs"].shape == (3, 6, 36) and a["actions"].shape == (3, 5, 8) and a["rewards"].shape == (3, 5)
+    assert a["particle_q"].shape == (3, 5, 41, 3) and a["held"].dtype == np.int32 and a["inv_mass"].shape == (3, 41)
+    assert "images" not in a
+    np.testing.assert_array_equal(a["truncated"][:, -1], True)
+    np.testing.assert_array_equal(a["truncated"][:, :-1], False)
+    assert not a["terminated"].any()
+    np.testing.assert_allclose(a["rewards"], 50 * a["performance"], rtol=1e-6)
+    # obs[t] is the state the action was taken in: it matches the stored simulator state
+    np.testing.assert_allclose(a["obs"][:, :, :3][:, :5], a["particle_q"][:, :, 0], rtol=1e-6)
+    tr = data.transitions()
+    assert tr["obs"].shape == (15, 36) and tr["next_obs"].shape == (15, 36) and tr["done"].sum() == 3
+    np.testing.assert_array_equal(tr["next_obs"][0], a["obs"][0, 1])
+    assert data.meta["normalized_performance"]["mean"] == pytest.approx(a["normalized_perf"][:, -1].mean())
+
+
+def test_round_trip(rope, tmp_path):
+    env, _, data = rope
+    npz, man = demos.save(data, tmp_path / "rope")
+    assert npz.name == "rope.npz" and man.name == "rope.json"
+    m = json.loads(man.read_text())
+    for k in ("env_hash", "episodes", "horizon", "format_version", "arrays"):
+        assert k in m
+    assert m["arrays"]["particle_q"]["shape"] == [3, 5, 41, 3] and len(m["arrays"]["actions"]["sha256"]) == 64
+    back = demos.load(tmp_path / "rope", env=env)
+    assert set(back.arrays) == set(data.arrays)
+    for k, v in data.arrays.items():
+        np.testing.assert_array_equal(back.arrays[k], v, err_msg=k)
+    assert back.meta["env_hash"] == data.meta["env_hash"]
+
+
+def test_mismatched_env_is_refused(rope, cache, tmp_path):
+    env, _, data = rope
+    demos.save(data, tmp_path / "rope")
+    other, _ = dmfd_env.make("straighten_rope", num_envs=2, horizon=6, bank_size=4, cache_dir=cache)
+    with pytest.raises(DatasetError, match=r"made for env 'straighten_rope' \(horizon 5.*not for this env .*horizon 6"):
+        demos.load(tmp_path / "rope", env=other)
+    image_env, _ = dmfd_env.make("straighten_rope", num_envs=2, horizon=5, bank_size=4, cache_dir=cache,
+                                 obs_mode="image")
+    with pytest.raises(DatasetError, match="has no images"):
+        demos.load(tmp_path / "rope", env=image_env)
+
+
+def test_truncated_and_corrupted_files(rope, tmp_path):
+    _, _, data = rope
+    npz, man = demos.save(data, tmp_path / "rope")
+    raw = npz.read_bytes()
+    npz.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(DatasetError, match="truncated"):
+        demos.load(tmp_path / "rope")
+    # same size, one byte flipped inside an array
+    bad = bytearray(raw)
+    bad[len(raw) // 2] ^= 0xFF
+    npz.write_bytes(bytes(bad))
+    with pytest.raises(DatasetError, match="corrupted"):
+        demos.load(tmp_path / "rope")
+    npz.write_bytes(raw)
+    demos.load(tmp_path / "rope")  # intact again
+    man.write_text(man.read_text()[:50])
+    with pytest.raises(DatasetError, match="corrupted manifest"):
+        demos.load(tmp_path / "rope")
+    man.unlink()
+    with pytest.raises(DatasetError, match="manifest not found"):
+        demos.load(tmp_path / "rope")
+
+
+def test_image_dataset(cache):
+    env, params = dmfd_env.make("straighten_rope", num_envs=2, horizon=3, bank_size=4, cache_dir=cache,
+                                obs_mode="image")
+    data = demos.generate(env, params, jax.random.key(0), 2)
+    assert data.arrays["images"].shape == (2, 4, 32, 32, 3) and data.arrays["images"].dtype == np.uint8
+    tr = data.transitions()
+    assert tr["image"].shape == (6, 32, 32, 3)
+    np.testing.assert_array_equal(tr["next_image"][0], data.arrays["images"][0, 1])
+
+
+def test_experts_cli_writes_dataset(tmp_path, cache):
+    out = tmp_path / "cli"
+    env = {**os.environ, "DMFD_CACHE": str(cache), "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, str(ROOT / "experiments" / "experts.py"), "--env", "straighten_rope",
+                        "--episodes", "2", "--horizon", "4", "--bank-size", "4", "--out", str(out)],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "p_hat(H): mean" in r.stdout
+    data = demos.load(out)
+    assert data.episodes == 2 and data.horizon == 4

@@ -1,0 +1,312 @@
+"""Tasks: reduced states, performance p and p_hat against independent NumPy implementations of
+the reference formulas, specs, banks, and the experts' p_hat (slow)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmfd_jax import env as dmfd_env
+from dmfd_jax import sim
+from dmfd_jax.tasks import SpecError, bank, get_spec, make_task, spec
+from dmfd_jax.tasks.straighten_rope import keypoint_indices
+
+ALL = ("straighten_rope", "cloth_fold", "cloth_fold_diag_pinned", "cloth_fold_diag")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("banks")
+
+
+def _state(q, pickers):
+    return sim.make_state(np.asarray(q, np.float32), np.asarray(pickers, np.float32))
+
+
+# ------------------------------------------------------------------------------------------
+# NumPy references (reference_setup.md 3.1-3.3), written from the spec, not from the code
+# ------------------------------------------------------------------------------------------
+
+
+def np_rope(q, length=0.5):
+    d = np.linalg.norm(q[0] - q[-1])
+    p = -abs(d - length)
+    return p, (p - (-length)) / length  # (p - reward_min) / reward_range
+
+
+def np_cloth_fold(q, q_init, nx, ny):
+    grid = np.arange(nx * ny).reshape(ny, nx)
+    x_split = nx // 2
+    a = grid[:, :x_split].flatten()
+    b = np.flip(grid, axis=1)[:, :x_split].flatten()
+    dist = np.mean(np.linalg.norm(q[a] - q[b], axis=1))
+    fix = np.mean(np.linalg.norm(q[b] - q_init[b], axis=1))
+    return -(dist + 1.2 * fix)
+
+
+def np_edges(q, n, n_ref=120):
+    g = q.reshape(n, n, 3)
+    top, bottom, left, right = g[0, :], g[-1, :], g[:, 0], g[:, -1]
+    p = -(np.linalg.norm(left - top) + np.linalg.norm(right - bottom))  # Frobenius norms
+    return p * math.sqrt(n_ref / n)
+
+
+def np_normalized(p, p0):
+    return (p - p0) / (0.0 - p0)
+
+
+# ------------------------------------------------------------------------------------------
+
+
+def test_registered_names_and_aliases():
+    assert set(ALL) <= set(dmfd_env.registered())
+    assert get_spec("cloth_fold_diag_unpinned").name == "cloth_fold_diag"
+
+
+@pytest.mark.parametrize("name, dim, act", [("straighten_rope", 36, 8), ("cloth_fold", 18, 8),
+                                            ("cloth_fold_diag_pinned", 15, 4), ("cloth_fold_diag", 15, 4)])
+def test_reduced_state_dims_and_contents(name, dim, act):
+    task = make_task(get_spec(name))
+    assert task.state_dim == dim and 4 * task.num_pickers == act
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2, task.num_particles, 3))
+    pk = rng.normal(size=(2, task.num_pickers, 3))
+    x = np.asarray(task.reduced_state(_state(q, pk)))
+    assert x.shape == (2, dim)
+    if task.ny == 1:
+        idx = [0, 4, 8, 12, 16, 20, 24, 28, 32, 40]
+        assert list(keypoint_indices(41)) == idx
+    else:
+        nx, ny = task.nx, task.ny
+        idx = [0, nx * (ny - 1), nx - 1, nx * ny - 1]
+    np.testing.assert_allclose(x[:, : 3 * len(idx)], q[:, idx].reshape(2, -1), rtol=1e-6)
+    np.testing.assert_allclose(x[:, 3 * len(idx):], pk.reshape(2, -1), rtol=1e-6)
+
+
+def test_rope_performance_matches_numpy():
+    task = make_task(get_spec("straighten_rope"))
+    rng = np.random.default_rng(1)
+    q = rng.normal(scale=0.3, size=(16, 41, 3)).astype(np.float32)
+    s = _state(q, np.zeros((16, 2, 3)))
+    p = np.asarray(task.performance(s, s.particle_q))
+    ph = np.asarray(task.normalized(task.performance(s, s.particle_q), jnp.zeros(16)))
+    for i in range(16):
+        ref_p, ref_ph = np_rope(q[i])
+        assert p[i] == pytest.approx(ref_p, abs=1e-6)
+        assert ph[i] == pytest.approx(ref_ph, abs=1e-6)  # absolute, not relative to s0
+
+
+def test_cloth_fold_performance_matches_numpy():
+    task = make_task(spec.override(get_spec("cloth_fold"), {"object.resolution": 9}))
+    rng = np.random.default_rng(2)
+    q0 = rng.normal(scale=0.2, size=(8, 81, 3)).astype(np.float32)
+    q = q0 + rng.normal(scale=0.05, size=q0.shape).astype(np.float32)
+    s, s0 = _state(q, np.zeros((8, 2, 3))), _state(q0, np.zeros((8, 2, 3)))
+    p = np.asarray(task.performance(s, s0.particle_q))
+    p0 = np.asarray(task.performance(s0, s0.particle_q))
+    ph = np.asarray(task.normalized(jnp.asarray(p), jnp.asarray(p0)))
+    for i in range(8):
+        assert p[i] == pytest.approx(np_cloth_fold(q[i], q0[i], 9, 9), rel=1e-5)
+        assert p0[i] == pytest.approx(np_cloth_fold(q0[i], q0[i], 9, 9), rel=1e-5)
+        assert ph[i] == pytest.approx(np_normalized(p[i], p0[i]), rel=1e-4)
+
+
+@pytest.mark.parametrize("n", [8, 40])
+def test_diagonal_performance_matches_numpy(n):
+    task = make_task(spec.override(get_spec("cloth_fold_diag_pinned"), {"object.resolution": n}))
+    rng = np.random.default_rng(3)
+    q = rng.normal(scale=0.3, size=(4, n * n, 3)).astype(np.float32)
+    p = np.asarray(task.performance(_state(q, np.zeros((4, 1, 3))), None))
+    for i in range(4):
+        assert p[i] == pytest.approx(np_edges(q[i], n), rel=1e-5)
+
+
+def _sheet(n, side=0.74375, fold=0.0):
+    """A flat sheet [n*n, 3] with the part beyond the diagonal line x + z = c reflected onto the
+    other side (a partial diagonal fold of fraction ``fold``), continuous in (x, z)."""
+    q = sim.flat_grid_positions(n, n, side / (n - 1), side / (n - 1), height=0.105)[0].astype(np.float64)
+    # reflect about the diagonal through corners [0,0] and [-1,-1] (x = z) the points with
+    # (z - x) > c, c shrinking from side (nothing) to 0 (the full fold) as ``fold`` goes 0 -> 1
+    c = (1.0 - fold) * side
+    d = q[:, 2] - q[:, 0]
+    m = d > c + 1e-6
+    q[m, 0], q[m, 2] = q[m, 2].copy(), q[m, 0].copy()
+    return q.astype(np.float32)
+
+
+def test_diagonal_p_hat_is_comparable_across_resolutions():
+    """The sqrt(n_ref / n) factor keeps p at the reference's magnitude; p_hat is a ratio, so the
+    same physical fold gives nearly the same p_hat at 40 and 120 particles per side."""
+    base = get_spec("cloth_fold_diag")
+    res = {}
+    for n in (40, 120):
+        task = make_task(spec.override(base, {"object.resolution": n}))
+        flat = _sheet(n)[None]
+        p0 = float(task.performance(_state(flat, np.zeros((1, 1, 3))), None)[0])
+        assert p0 == pytest.approx(-13.3, abs=0.3)  # reference: about -13.3 for the flat sheet
+        res[n] = [float(task.normalized(task.performance(_state(_sheet(n, fold=f)[None], np.zeros((1, 1, 3))),
+                                                          None), jnp.float32(p0))[0]) for f in (0.3, 0.7, 1.0)]
+    np.testing.assert_allclose(res[40], res[120], atol=0.03)
+    assert res[40][-1] == pytest.approx(1.0, abs=1e-5)  # the complete diagonal fold is perfect
+
+
+# ------------------------------------------------------------------------------------------
+# Specs
+# ------------------------------------------------------------------------------------------
+
+
+def test_unknown_env_lists_valid_names():
+    with pytest.raises(ValueError, match="valid names: .*cloth_fold.*straighten_rope"):
+        dmfd_env.make("cloth_folds")
+
+
+@pytest.mark.parametrize("dotted, value, msg", [
+    ("pickers.radius", -0.05, "pickers.radius: must be > 0"),
+    ("horizon", 0, "horizon: must be > 0"),
+    ("rsi_prob_state", 1.5, r"rsi_prob_state: must be in \[0, 1\]"),
+    ("object.resolution", 2, "object.resolution: must be in 4..256"),
+    ("object.particles_min", 200, "object.particles_min: must be <= particles_max"),
+    ("camera.position", [0.0, 1.0], "camera.position: expected 3 values"),
+    ("pickers.count", "two", "pickers.count: expected an integer"),
+])
+def test_invalid_spec_fields_are_named(dotted, value, msg):
+    with pytest.raises(SpecError, match=msg):
+        spec.override(get_spec("cloth_fold"), {dotted: value})
+
+
+def test_spec_file_errors(tmp_path):
+    from dmfd_jax.tasks import OBJECT_TYPES
+
+    good = get_spec("straighten_rope")
+    text = (dmfd_env_dir() / "straighten_rope.toml").read_text()
+    (tmp_path / "rope_bad.toml").write_text(text.replace("\nradius = 0.02\n", "\nradius = 0.02\nradiuss = 1\n"))
+    with pytest.raises(SpecError, match=r"rope_bad.toml: pickers.radiuss: unknown field; valid fields of pickers"):
+        spec.load(tmp_path / "rope_bad.toml", OBJECT_TYPES)
+    (tmp_path / "rope_missing.toml").write_text(text.replace("count = 2\n", ""))
+    with pytest.raises(SpecError, match="pickers.count: missing required field"):
+        spec.load(tmp_path / "rope_missing.toml", OBJECT_TYPES)
+    (tmp_path / "rope_task.toml").write_text(text.replace('task = "straighten_rope"', 'task = "rope"'))
+    with pytest.raises(SpecError, match="task: unknown task implementation 'rope'; valid: cloth_fold"):
+        spec.load(tmp_path / "rope_task.toml", OBJECT_TYPES)
+    (tmp_path / "rope_copy.toml").write_text(text)  # adding a variant = adding a file
+    copy = spec.load(tmp_path / "rope_copy.toml", OBJECT_TYPES)
+    assert copy.name == "rope_copy" and copy.object == good.object
+
+
+def dmfd_env_dir():
+    from dmfd_jax.tasks import envs_dir
+
+    return envs_dir()
+
+
+def test_spec_hash_tracks_dynamics_not_text():
+    s = get_spec("cloth_fold")
+    assert spec.spec_hash(s) == spec.spec_hash(spec.override(s, {"description": "other words"}))
+    assert spec.spec_hash(s) != spec.spec_hash(spec.override(s, {"horizon": 100}))
+    assert spec.spec_hash(s) != spec.spec_hash(spec.override(s, {"object.resolution": 16}))
+
+
+# ------------------------------------------------------------------------------------------
+# Banks
+# ------------------------------------------------------------------------------------------
+
+
+def test_cloth_fold_bank_follows_the_reference_distribution(cache):
+    s = spec.override(get_spec("cloth_fold"), {"object.resolution": 8})
+    task = make_task(s)
+    b = bank.load_or_generate(task, 24, cache)
+    q = np.asarray(b.sim.particle_q).reshape(24, 8, 8, 3)
+    width = np.linalg.norm(q[:, :, -1] - q[:, :, 0], axis=-1).mean(1)   # along the columns
+    height = np.linalg.norm(q[:, -1] - q[:, 0], axis=-1).mean(1)
+    for side in (width, height):
+        assert np.all(side >= 59 * 0.00625 - 2e-3) and np.all(side <= 118 * 0.00625 + 2e-3)
+    assert side.std() > 0.03  # sizes vary
+    angle = np.degrees(np.arctan2(q[:, 0, -1, 2] - q[:, 0, 0, 2], q[:, 0, -1, 0] - q[:, 0, 0, 0]))
+    assert np.all(np.abs(angle) <= 45.5) and angle.max() - angle.min() > 20
+    np.testing.assert_allclose(q[..., [0, 2]].mean(axis=(1, 2)), 0.0, atol=1e-5)  # centred
+    np.testing.assert_allclose(q[..., 1], 0.005, atol=1e-3)                        # flat on the floor
+    # pickers at (cx, 0.1, cz +- 0.1) around the column-0 edge's midpoint; bounds x +- 0.65, z +- 0.35
+    c = 0.5 * (q[:, 0, 0] + q[:, -1, 0])
+    pk = np.asarray(b.sim.picker_q)
+    np.testing.assert_allclose(pk[:, 0], c * [1, 0, 1] + [0, 0.1, 0.1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(b.model.picker_high) - c * [1, 0, 1], np.tile([0.65, 0.45, 0.35], (24, 1)),
+                               atol=1e-5)
+    # per-env rest lengths = spacings
+    sx = np.asarray(b.model.rest)[:, 0]
+    np.testing.assert_allclose(sx, width / 7, rtol=2e-3)
+
+
+def test_bank_is_cached_and_regenerated_when_damaged(cache):
+    task = make_task(spec.override(get_spec("cloth_fold_diag_pinned"), {"object.resolution": 8}))
+    b1 = bank.load_or_generate(task, 3, cache)
+    files = sorted(cache.glob("cloth_fold_diag_pinned-*-3.npz"))
+    assert len(files) == 1 and files[0].with_suffix(".json").exists()
+    b2 = bank.load_or_generate(task, 3, cache)
+    np.testing.assert_array_equal(np.asarray(b1.sim.particle_q), np.asarray(b2.sim.particle_q))
+    files[0].write_bytes(files[0].read_bytes()[:100])  # truncate
+    with pytest.warns(UserWarning, match="regenerating"):
+        b3 = bank.load_or_generate(task, 3, cache)
+    np.testing.assert_array_equal(np.asarray(b1.sim.particle_q), np.asarray(b3.sim.particle_q))
+
+
+def test_diagonal_bank_rests_on_the_table_and_pins_under_the_box(cache):
+    for name, pinned in (("cloth_fold_diag_pinned", True), ("cloth_fold_diag", False)):
+        task = make_task(spec.override(get_spec(name), {"object.resolution": 16}))
+        b = bank.load_or_generate(task, 1, cache)
+        q = np.asarray(b.sim.particle_q)[0]
+        np.testing.assert_allclose(q[:, 1], 0.1 + 0.005, atol=1e-3)  # on the table, not at y = 0.1
+        w = np.asarray(b.sim.inv_mass)[0]
+        under = np.all(np.abs(q - [0.25, 0.12, -0.25]) <= np.asarray([0.1, 0.04, 0.1]) + 0.005, axis=-1)
+        assert (w == 0).sum() == (under.sum() if pinned else 0) and (not pinned or under.sum() > 4)
+        np.testing.assert_allclose(np.asarray(b.sim.picker_q)[0, 0], [-0.371875, 0.15, 0.0], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(b.model.picker_low)[0], [-1.021875, 0.05, -0.35], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(b.model.picker_high)[0], [0.278125, 0.45, 0.35], atol=1e-4)
+
+
+def test_rope_bank_is_crumpled_and_centred(cache):
+    task = make_task(get_spec("straighten_rope"))
+    b = bank.load_or_generate(task, 8, cache)
+    q = np.asarray(b.sim.particle_q)
+    np.testing.assert_allclose(q[..., [0, 2]].mean(1), 0.0, atol=1e-5)
+    assert np.all(q[..., 1] < 0.02)  # settled on the floor
+    ph = 1 - np.abs(np.linalg.norm(q[:, 0] - q[:, -1], axis=-1) - 0.5) / 0.5
+    assert ph.mean() < 0.9 and ph.std() > 0.02  # random pick-and-drops bend the rope
+    pk = np.asarray(b.sim.picker_q)
+    c = 0.5 * (q.min(1) + q.max(1))
+    np.testing.assert_allclose(pk[:, 0], c * [1, 0, 1] + [0, 0.1, 0.04], atol=1e-5)
+    np.testing.assert_allclose(pk[:, 1], c * [1, 0, 1] + [0, 0.1, -0.04], atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# Experts (target: p_hat(H) >= paper - 0.02)
+# ------------------------------------------------------------------------------------------
+
+
+def _expert_p_hat(name, episodes, cache, seed=0, **kw):
+    from dmfd_jax import demos
+
+    e, params = dmfd_env.make(name, num_envs=episodes, cache_dir=cache, **kw)
+    data = demos.generate(e, params, jax.random.key(seed), episodes)
+    return data.final_normalized_performance
+
+
+def test_rope_expert_reaches_target(cache):
+    p = _expert_p_hat("straighten_rope", 8, cache, bank_size=16)
+    assert p.mean() >= 0.829 - 0.02 and p.min() > 0.7
+
+
+@pytest.mark.slow
+def test_cloth_fold_expert_reaches_target(cache):
+    p = _expert_p_hat("cloth_fold", 4, cache, bank_size=8)
+    assert p.mean() >= 0.706 - 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, target", [("cloth_fold_diag_pinned", 0.906), ("cloth_fold_diag", 0.927)])
+def test_diagonal_expert_reaches_target(name, target, cache):
+    p = _expert_p_hat(name, 1, cache)
+    assert p.mean() >= target - 0.02
