@@ -32,8 +32,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .agents.dmfd import (ALGOS, AgentConfig, AgentState, agent_augments, check_agent_config, make_agent,
-                          resolve_agent_config)
+from .agents.dmfd import (
+    ALGOS,
+    AgentConfig,
+    AgentState,
+    agent_augments,
+    check_agent_config,
+    make_agent,
+    resolve_agent_config,
+)
 from .buffer import BufferState, Transition, make_buffer
 from .env import TimeStep
 

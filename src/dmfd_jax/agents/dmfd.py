@@ -26,7 +26,7 @@ Baselines (``BASELINES``, reference_setup.md §9; ``ALGOS`` = both tables) add t
 |----------|---------------|--------------------------------------------------------------------------------|
 | bc       | -             | ``objective='bc'``: actor only, MSE to demo actions, demo rows only, 512 wide   |
 | sac_bc   | sac_lfd       | actor first trained by BC for ``bc_pretrain_steps`` on the demos (same run)     |
-| sac_drq  | sac (image)   | K = M = 2 random-shift views averaged in target / critic loss; batch 128, lr 1e-3, tau 0.01 |
+| sac_drq  | sac (image)   | K = M = 2 shift views averaged in target / critic loss; batch 128, lr 1e-3, tau 0.01 |
 | sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key encoder) |
 
 Preset values fill fields left ``None`` or at their ``AgentConfig`` default (a baseline's width,

@@ -30,9 +30,9 @@ def effective_inv_mass(inv_mass, held):
     return jnp.where(is_held, 0.0, inv_mass)
 
 
-def picker_step(model: Model, q, picker_q, held, action, cfg: SimConfig):
-    """Mirror of ``picker_kernel``: release, move, grasp, carry (not below the floor); pickers
-    in index order."""
+def picker_step(model: Model, q, picker_q, held, action, inv_mass, cfg: SimConfig):
+    """Mirror of ``picker_kernel``: release, move, grasp (never a pinned particle), carry (not
+    below the floor); pickers in index order."""
     n = q.shape[1]
     idx = jnp.arange(n)[None, :]
     for p in range(picker_q.shape[1]):
@@ -46,7 +46,7 @@ def picker_step(model: Model, q, picker_q, held, action, cfg: SimConfig):
             if o != p:
                 taken = taken | (idx == held[:, o][:, None])
         d = _norm(q - old[:, None, :])
-        cand = (d <= model.pick_distance[:, None]) & ~taken
+        cand = (d <= model.pick_distance[:, None]) & ~taken & (inv_mass > 0.0)
         dm = jnp.where(cand, d, jnp.inf)
         j = jnp.argmin(dm, axis=1).astype(jnp.int32)
         found = jnp.any(cand, axis=1)
@@ -151,7 +151,7 @@ def predict(q, qd, w, cfg: SimConfig):
     return q, q + v * cfg.substep_dt
 
 
-def solve(model: Model, x, w, cand, picker_q, cfg: SimConfig):
+def solve(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
     """Mirror of ``solve_kernel``: one Jacobi pass of all stencil and self-collision
     constraints with FleX's local (averaged) relaxation, then contact projection."""
     e, n, _ = x.shape
@@ -185,8 +185,19 @@ def solve(model: Model, x, w, cand, picker_q, cfg: SimConfig):
             length = _norm(d)
             wsum = w + wj
             ok = (j >= 0) & (length < rs) & (length > _EPS) & (wsum > 0.0)
-            s = (w / jnp.where(ok, wsum, 1.0)) * ((rs - length) / jnp.where(ok, length, 1.0))
-            acc = acc + jnp.where(ok[..., None], d * s[..., None], 0.0)
+            wr = w / jnp.where(ok, wsum, 1.0)
+            s = wr * ((rs - length) / jnp.where(ok, length, 1.0))
+            corr = d * s[..., None]
+            # particle friction, as solve_kernel
+            n = d / jnp.where(ok, length, 1.0)[..., None]
+            x0j = jnp.take_along_axis(x0, jc[..., None], axis=1)
+            rel = (x - x0) - (xj - x0j)
+            rel_t = rel - n * jnp.sum(rel * n, axis=-1, keepdims=True)
+            lt = _norm(rel_t)
+            lim = cfg.self_friction * (rs - length)
+            frac = jnp.where(lt > lim, lim / jnp.where(lt > 0.0, lt, 1.0), 1.0)
+            corr = jnp.where((lt > _EPS)[..., None], corr - rel_t * (wr * frac)[..., None], corr)
+            acc = acc + jnp.where(ok[..., None], corr, 0.0)
             cnt = cnt + ok.astype(x.dtype)
     p = x + jnp.where((cnt > 0.0)[..., None], acc * (cfg.relaxation / jnp.maximum(cnt, 1.0))[..., None], 0.0)
     p = project_contacts(model, p, picker_q)
@@ -219,7 +230,8 @@ def finalize(model: Model, x0, xf, qd, w, cfg: SimConfig):
 
 def sim_step(model: Model, state: SimState, action, cfg: SimConfig) -> SimState:
     """One simulator step (``cfg.dt``) with a sanitised action [E, P, 4]."""
-    q, picker_q, held = picker_step(model, state.particle_q, state.picker_q, state.held, action, cfg)
+    q, picker_q, held = picker_step(model, state.particle_q, state.picker_q, state.held, action,
+                                    state.inv_mass, cfg)
     qd = state.particle_qd
     w = effective_inv_mass(state.inv_mass, held)
     cand = self_collision_candidates(model, q, cfg) if cfg.self_collision else None
@@ -227,7 +239,7 @@ def sim_step(model: Model, state: SimState, action, cfg: SimConfig) -> SimState:
     def substep(_, carry):
         q, qd = carry
         x0, x = predict(q, qd, w, cfg)
-        x = jax.lax.fori_loop(0, cfg.iterations, lambda _, x: solve(model, x, w, cand, picker_q, cfg), x)
+        x = jax.lax.fori_loop(0, cfg.iterations, lambda _, x: solve(model, x, x0, w, cand, picker_q, cfg), x)
         return finalize(model, x0, x, qd, w, cfg)
 
     q, qd = jax.lax.fori_loop(0, cfg.substeps, substep, (q, qd))

@@ -34,6 +34,7 @@ def picker_kernel(
     picker_low: wp.array(dtype=wp.vec3),
     picker_high: wp.array(dtype=wp.vec3),
     contact_radius: wp.array(dtype=float),
+    inv_mass: wp.array2d(dtype=float),
     speed: float,
     q: wp.array2d(dtype=wp.vec3),
     picker_q: wp.array2d(dtype=wp.vec3),
@@ -67,7 +68,8 @@ def picker_kernel(
                 for o in range(picker_q.shape[1]):
                     if o != p and held[e, o] == j:
                         taken = True
-                if not taken:
+                # pinned particles (inverse mass 0, e.g. under the pin box) cannot be picked up
+                if not taken and inv_mass[e, j] > 0.0:
                     d = wp.length(q[e, j] - old)
                     if d <= reach and d < best:
                         best = d
@@ -337,6 +339,7 @@ def project_contacts(
 @wp.kernel
 def solve_kernel(
     x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
     rest: wp.array2d(dtype=float),
@@ -344,6 +347,7 @@ def solve_kernel(
     cand: wp.array3d(dtype=wp.int32),
     self_radius: wp.array(dtype=float),
     use_self: int,
+    self_friction: float,
     nx: int,
     ny: int,
     relaxation: float,
@@ -423,7 +427,20 @@ def solve_kernel(
             wsum = wi + wj
             if length < rs and length > EPS and wsum > 0.0:
                 s = (wi / wsum) * ((rs - length) / length)
-                acc = acc + d * s
+                corr = d * s
+                # particle friction (FleX particleFriction): cancel the pair's relative tangential
+                # motion over the substep, up to friction x penetration, so folds do not slide open
+                n = d / length
+                rel = (xi - x0[e, i]) - (x[e, j] - x0[e, j])
+                rel_t = rel - n * wp.dot(rel, n)
+                lt = wp.length(rel_t)
+                if lt > EPS:
+                    lim = self_friction * (rs - length)
+                    frac = float(1.0)
+                    if lt > lim:
+                        frac = lim / lt
+                    corr = corr - rel_t * ((wi / wsum) * frac)
+                acc = acc + corr
                 cnt = cnt + 1.0
     p = xi
     if cnt > 0.0:

@@ -74,6 +74,12 @@ class SimConfig:
     self_margin:      extra search radius over self_radius when building that list (m);
                       the list is rebuilt every simulator step, so the margin covers the
                       relative motion within one step
+    self_friction:    friction between colliding cloth particles: their relative tangential
+                      motion per substep is cancelled up to this times the penetration depth.
+                      FleX uses particleFriction 1.0; 0.3 here stops an unfinished Cloth Fold from
+                      sliding open (0 let bank entry 317 fall from p_hat 0.83 to 0.0) while
+                      the diagonal expert still lays its corner flat (p_hat 0.931 unpinned,
+                      0.910 pinned at 0.3 vs 0.894 / 0.912 at 0.6, one CPU episode each)
     self_search:      how Warp builds that list: "grid" (a uniform grid per env, O(N)) or
                       "brute" (all pairs, O(N^2)); both give the same list
     """
@@ -92,6 +98,7 @@ class SimConfig:
     self_collision: bool = True
     self_neighbours: int = 8
     self_margin: float = 0.01
+    self_friction: float = 0.3
     self_search: str = "grid"
 
     def __post_init__(self):

@@ -57,7 +57,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         for _ in range(cfg.steps_per_action):
             # PICKERS
             wp.launch(K.picker_kernel, dim=num_envs,
-                      inputs=[action, pick_distance, picker_low, picker_high, contact_radius, cfg.picker_speed],
+                      inputs=[action, pick_distance, picker_low, picker_high, contact_radius, inv_mass,
+                              cfg.picker_speed],
                       outputs=[q, picker_q, held])
             # SELF-COLLISION LIST (once per simulator step)
             if use_self and cfg.self_search == "brute":
@@ -84,9 +85,9 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                 src, dst = q, xa
                 for _ in range(cfg.iterations):
                     wp.launch(K.solve_kernel, dim=dims,
-                              inputs=[src, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
-                                      nx, ny, cfg.relaxation, contact_radius, box_center, box_half,
-                                      picker_q, picker_radius],
+                              inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
+                                      use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
+                                      box_center, box_half, picker_q, picker_radius],
                               outputs=[dst])
                     src, dst = dst, src
                 # FINALIZE (reads src, writes q and qd element-wise: in place is safe)

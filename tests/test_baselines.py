@@ -1,0 +1,216 @@
+"""The remaining baselines (reference_setup.md §9): BC, SAC-BC, SAC-DrQ, SAC-CURL. Losses against
+hand-computed values, the presets, one update of each, and short trainings on the probe env."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmfd_jax.agents import ALGOS, BASELINES, PRESETS, AgentConfig, losses, make_agent, resolve_agent_config
+from dmfd_jax.agents.probe_env import collect_demos, make_probe, rsi_bank_from_demos
+from dmfd_jax.buffer import Transition
+from dmfd_jax.env import Observation
+from dmfd_jax.train import TrainConfig, make_train, resolve_config
+
+
+# ------------------------------------------------------------------------------------------------
+def test_bc_losses_by_hand():
+    mean = jnp.array([[0.5, 0.0], [0.0, 0.0]])
+    demo = jnp.array([[0.0, 0.0], [0.0, 1.0]])
+    assert float(losses.bc_mse_loss(mean, demo)) == pytest.approx((0.25 + 1.0) / 4)
+    log_std = jnp.array([0.0, math.log(0.5)])
+    # -log N per row, summed over dims: 0.5 z^2 + log sigma + 0.5 log 2 pi
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    row0 = (0.5 * 0.25 + 0 + half_log_2pi) + (0 + math.log(0.5) + half_log_2pi)
+    row1 = (0 + 0 + half_log_2pi) + (0.5 * 4.0 + math.log(0.5) + half_log_2pi)
+    assert float(losses.bc_nll_loss(mean, log_std, demo)) == pytest.approx((row0 + row1) / 2, rel=1e-6)
+
+
+def test_drq_averaged_target_and_critic_loss_by_hand():
+    r = jnp.array([1.0, 2.0])
+    d = jnp.array([1.0, 0.0])
+    # K = 2 views of s': min over critics = [3, 1] and [1, 5]
+    q_next = jnp.array([[[3.0, 5.0], [4.0, 1.0]], [[1.0, 5.0], [2.0, 6.0]]])
+    # y_1 = [1 + 0.9 * 3, 2] = [3.7, 2];  y_2 = [1 + 0.9 * 1, 2] = [1.9, 2]
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next, 0.9), [2.8, 2.0], rtol=1e-6)
+    logp = jnp.array([[1.0, 0.0], [3.0, 0.0]])  # entropy backup, alpha 0.5: y_1 = 3.25, y_2 = 0.55 (row 0)
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next, 0.9, logp, 0.5), [1.9, 2.0], rtol=1e-6)
+    # K = 1 is the plain target
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next[:1], 0.9),
+                               losses.bellman_target(r, d, q_next[0], 0.9), rtol=1e-6)
+    # M = 2 views of s: mean of the two twin-MSE losses (0.5 + 6.5 = 7, 0 + 0 = 0)
+    q = jnp.array([[[1.0, 2.0], [3.0, 4.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    assert float(losses.drq_critic_loss(q, jnp.array([1.0, 1.0]))) == pytest.approx(3.5)
+
+
+def test_curl_logits_labels_by_hand():
+    z_a = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    z_p = jnp.array([[1.0, 0.0], [0.0, 2.0]])
+    w = jnp.array([[1.0, 0.5], [0.0, 1.0]])
+    # raw = z_a W z_p^T = [[1, 1], [0, 2]]; minus the row max -> [[0, 0], [-2, 0]]
+    logits = losses.curl_logits(z_a, z_p, w)
+    np.testing.assert_allclose(logits, [[0.0, 0.0], [-2.0, 0.0]], atol=1e-6)
+    # labels = arange(B): row 0 -> col 0 (p = 1/2), row 1 -> col 1 (p = 1 / (1 + e^-2))
+    want = 0.5 * (math.log(2.0) + math.log(1.0 + math.exp(-2.0)))
+    assert float(losses.curl_loss(logits)) == pytest.approx(want, rel=1e-6)
+    # the positives (key encoder) get no gradient; the anchors and W do
+    g_a, g_p, g_w = jax.grad(lambda a, p, w: losses.curl_loss(losses.curl_logits(a, p, w)), argnums=(0, 1, 2))(
+        z_a, z_p, w)
+    assert float(jnp.abs(g_p).sum()) == 0.0 and float(jnp.abs(g_a).sum()) > 0 and float(jnp.abs(g_w).sum()) > 0
+
+
+def test_presets_and_unknown_algo():
+    assert list(ALGOS) == ["dmfd", "awac", "sac", "sac_lfd", "bc", "sac_bc", "sac_drq", "sac_curl"]
+    assert set(PRESETS) == {"dmfd", "awac", "sac", "sac_lfd"} and set(BASELINES) == set(ALGOS) - set(PRESETS)
+    bc = resolve_agent_config(AgentConfig(), "bc")
+    assert (bc.objective, bc.hidden_dim, bc.batch_size, bc.bc_lr, bc.bc_adam_b1, bc.bc_adam_b2) == (
+        "bc", 512, 512, 5e-4, 0.95, 0.9)
+    drq = resolve_agent_config(AgentConfig(), "sac_drq")
+    assert (drq.target_augs, drq.q_augs, drq.batch_size, drq.actor_lr, drq.critic_lr, drq.tau, drq.learn_alpha) == (
+        2, 2, 128, 1e-3, 1e-3, 0.01, True)
+    curl = resolve_agent_config(AgentConfig(), "sac_curl")
+    assert (curl.curl_weight, curl.encoder_tau, curl.encoder) == (1.0, 0.05, "code")
+    assert resolve_agent_config(AgentConfig(batch_size=64), "sac_drq").batch_size == 64  # user wins
+    assert resolve_agent_config(AgentConfig(), "sac_bc").bc_pretrain_steps > 0
+    assert resolve_agent_config(AgentConfig(), "dmfd").target_augs == 0  # the paper's presets are unchanged
+    with pytest.raises(ValueError, match="unknown ALGO 'ppo'; valid: dmfd, awac, sac, sac_lfd, bc, sac_bc, sac_drq"):
+        resolve_config(TrainConfig(algo="ppo"))
+    with pytest.raises(ValueError, match="image method"):
+        resolve_config(TrainConfig(algo="sac_drq", obs_mode="state"))
+    with pytest.raises(ValueError, match="needs use_demos"):
+        resolve_config(TrainConfig(algo="bc", use_demos=False))
+    with pytest.raises(ValueError, match="encoder 'code'"):
+        make_agent(dataclasses.replace(curl, encoder="paper"), 2, True)
+
+
+# ------------------------------------------------------------------------------------------------
+def _image_batch(b=8, size=16, seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 6)
+    img = lambda kk: jax.random.randint(kk, (b, size, size, 3), 0, 256).astype(jnp.uint8)  # noqa: E731
+    o = Observation(state=jax.random.normal(k[0], (b, 5)), image=img(k[1]))
+    o2 = Observation(state=jax.random.normal(k[2], (b, 5)), image=img(k[3]))
+    return Transition(obs=o, action=jax.random.uniform(k[4], (b, 2), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[5], (b,)), next_obs=o2, terminated=jnp.zeros(b, bool),
+                      truncated=jnp.zeros(b, bool), is_demo=jnp.zeros(b, bool))
+
+
+@pytest.mark.parametrize("algo", ["sac_drq", "sac_curl"])
+def test_image_baseline_update(algo):
+    c = resolve_agent_config(AgentConfig(hidden_dim=32, batch_size=8), algo)
+    agent = make_agent(c, 2, True)
+    batch = _image_batch()
+    s0 = agent.init(jax.random.PRNGKey(0), batch.obs)
+    s1, m = jax.jit(agent.update)(s0, batch, jax.random.PRNGKey(1))
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(s1))
+    if algo == "sac_curl":
+        assert "curl_loss" in m and float(m["curl_loss"]) > 0
+        assert not bool(jnp.array_equal(s0.aux["w"], s1.aux["w"]))
+        # momentum key encoder: k <- (1 - 0.05) k + 0.05 (updated actor encoder)
+        enc1 = s1.actor_params["params"]["ImageEncoder_0"]
+        want = jax.tree.map(lambda k, q: 0.95 * k + 0.05 * q, s0.aux["key_encoder"]["params"], enc1)
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(s1.aux["key_encoder"]["params"]), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    else:
+        # the reported target is DrQ's K = 2 average: view k of s' (per-sample shifts), its own a'_k
+        from dmfd_jax.buffer import random_shift
+
+        key = jax.random.PRNGKey(1)
+        k_next, _ = jax.random.split(key)
+        qs, lps = [], []
+        for i, kv in enumerate(jax.random.split(jax.random.fold_in(key, 1), 2)):
+            nobs = batch.next_obs.replace(image=random_shift(kv, batch.next_obs.image, 2, per_sample=True))
+            mean, log_std = agent.actor.apply(s0.actor_params, nobs)
+            a = losses.gaussian_sample(k_next if i == 0 else jax.random.fold_in(k_next, i), mean, log_std)
+            lps.append(losses.gaussian_log_prob(mean, log_std, a))
+            qs.append(agent.critic.apply(s0.target_critic_params, nobs, a))
+        y = losses.drq_target(batch.reward, jnp.ones(8), jnp.stack(qs), c.gamma, jnp.stack(lps), jnp.exp(s0.log_alpha))
+        assert float(m["target"]) == pytest.approx(float(jnp.mean(y)), rel=1e-4, abs=1e-5)
+    with pytest.raises(ValueError, match="image observations"):
+        make_agent(c, 2, False)
+
+
+# ------------------------------------------------------------------------------------------------
+def _setup(algo, obs_mode="state", **agent_kw):
+    base = dict(hidden_dim=64, batch_size=64, actor_lr=1e-3, critic_lr=1e-3)
+    base.update(agent_kw)
+    c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode=obs_mode, num_envs=4, total_env_steps=1000,
+                                   chunk_env_steps=1000, demo_episodes=16, buffer_capacity=4000, eval_every=0,
+                                   eval_episodes=16, checkpoint_every=0, progress=False, tensorboard=False,
+                                   agent=AgentConfig(**base)))
+    env, params = make_probe(4, obs_mode, image_size=16)
+    demos = None
+    if c.use_demos:
+        demos = collect_demos(env, params, jax.random.PRNGKey(1), c.demo_episodes)
+        params = rsi_bank_from_demos(env, demos)
+    eval_env, _ = make_probe(16, obs_mode, image_size=16)
+    fns = make_train(c, env, params, demos, eval_env)
+    return c, fns, params, demos
+
+
+def _phat(fns, runner, params):
+    return float(jax.jit(fns.evaluate)(runner, jax.random.PRNGKey(5), params)["normalized_performance"].mean())
+
+
+def _train(algo, chunks, obs_mode="state", **agent_kw):
+    c, fns, params, demos = _setup(algo, obs_mode, **agent_kw)
+    runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
+    first = _phat(fns, runner, params)
+    chunk = jax.jit(fns.train_chunk)
+    for _ in range(chunks):
+        runner, m = chunk(runner, params)
+    return c, fns, params, demos, runner, first, _phat(fns, runner, params), m
+
+
+def test_bc_reproduces_expert_and_ignores_online_rows():
+    c, fns, params, demos, runner, first, last, m = _train("bc", 1, batch_size=128)
+    assert c.protect_demos and c.agent.objective == "bc"
+    act = fns.agent.act(runner.agent.actor_params, Observation(state=demos.obs.state))
+    err = jnp.abs(act - demos.action)
+    assert float(err.mean()) < 0.05 and float(jnp.quantile(err, 0.95)) < 0.15, (float(err.mean()),)
+    assert last > first + 0.5 and last > 0.9, (first, last)
+    # the demo rows are still at the front (protected) and only they were sampled (size = protected)
+    n = demos.action.shape[0]
+    assert int(runner.buffer.protected) == n
+    np.testing.assert_array_equal(runner.buffer.data.action[:n], demos.action)
+
+
+def test_sac_bc_starts_from_bc_actor():
+    c, fns, params, demos = _setup("sac_bc", bc_pretrain_steps=300, bc_batch_size=64)
+    r_bc = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
+    _, fns0, _, _ = _setup("sac_lfd")
+    r_rand = jax.jit(fns0.init)(jax.random.PRNGKey(0), params, demos)
+    p_bc, p_rand = _phat(fns, r_bc, params), _phat(fns0, r_rand, params)
+    assert p_bc > p_rand + 0.5 and p_bc > 0.9, (p_bc, p_rand)
+    # then SAC fine-tunes it and stays well above the untrained actor
+    r, _ = jax.jit(fns.train_chunk)(r_bc, params)
+    assert _phat(fns, r, params) > p_rand + 0.4
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="image SAC on the 16 px probe was seen to settle on a constant action within 1000 "
+                          "steps; learning not yet demonstrated on CPU", strict=False)
+@pytest.mark.parametrize("algo", ["sac_drq", "sac_curl"])
+def test_image_baselines_learn_probe(algo):
+    *_, first, last, m = _train(algo, 3, "image", hidden_dim=64, batch_size=32)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert last > first + 0.3, (first, last)
+
+
+@pytest.mark.parametrize("algo", [pytest.param("sac_drq", marks=pytest.mark.slow), "sac_curl"])
+def test_image_baselines_train_chunk_runs(algo):
+    """Through the trainer (buffer crop off, the update draws the views); sac_drq compiles ~1 min on CPU."""
+    c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode="image", num_envs=4, total_env_steps=8,
+                                   chunk_env_steps=8, demo_episodes=4, buffer_capacity=200, eval_every=0,
+                                   eval_episodes=4, checkpoint_every=0, progress=False, tensorboard=False,
+                                   agent=AgentConfig(hidden_dim=16, batch_size=8)))
+    env, params = make_probe(4, "image", image_size=16)
+    fns = make_train(c, env, params, None)
+    runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, None)
+    runner, m = jax.jit(fns.train_chunk)(runner, params)
+    assert int(runner.agent.steps) == 8 and all(np.isfinite(float(v)) for v in m.values())
