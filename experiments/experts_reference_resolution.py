@@ -1,0 +1,50 @@
+"""Expert p̂(H) of the diagonal tasks at the default and at the reference resolution (120 x 120).
+
+The diagonal tasks have one initial state and a deterministic CPU simulator, so one episode per
+task and resolution is the whole distribution. Usage:
+
+    python experiments/experts_reference_resolution.py [--resolutions 40 120] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from dmfd_jax import demos, env  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tasks", nargs="+", default=["cloth_fold_diag_pinned", "cloth_fold_diag"])
+    ap.add_argument("--resolutions", nargs="+", type=int, default=[40, 120])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    device = "cpu" if dev.platform == "cpu" else dev.device_kind.replace(" ", "_")
+    records = []
+    for task in args.tasks:
+        for res in args.resolutions:
+            t0 = time.perf_counter()
+            e, params = env.make(task, num_envs=1, overrides={"object.resolution": res})
+            data = demos.generate(e, params, jax.random.key(0), 1)
+            p = float(data.final_normalized_performance.mean())
+            rec = {"task": task, "resolution": res, "episodes": 1, "p_hat": p, "horizon": e.horizon,
+                   "device": device, "seconds": round(time.perf_counter() - t0, 1)}
+            records.append(rec)
+            print(json.dumps(rec), flush=True)
+    out = Path(args.out) if args.out else (Path(__file__).parent / "results" /
+                                           f"experts_reference_resolution_{device}.json")
+    out.write_text(json.dumps(records, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
