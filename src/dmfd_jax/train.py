@@ -123,10 +123,12 @@ _NEUTRAL = dict(total_env_steps=1, eval_every=0, eval_episodes=1, checkpoint_eve
 assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
 
 
-# The 'cpu' budget: what fits ~10 minutes on a 2-core machine and still visibly learns. Only fields
-# left at None (and the agent width, see TrainConfig.budget) are filled from it.
-CPU_BUDGET = dict(total_env_steps_state=6_000, total_env_steps_image=3_000, demo_episodes=64,
-                  hidden_dim=256, eval_every=1_000, chunk_env_steps=500, num_envs=20)
+# The 'cpu' budget: what finishes within 15 minutes on a 2-core machine. Measured: `make train
+# ENV=cloth_fold_diag` took 8 min 7 s on the 2-core dev machine, but its evaluation p_hat stayed at
+# ~0.0004 (no visible learning at this budget); a 6,000-step / 64-demo budget ran past 15 minutes.
+# Only fields left at None (and the agent width, see TrainConfig.budget) are filled from it.
+CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8,
+                  hidden_dim=256, eval_every=500, chunk_env_steps=500, num_envs=10)
 
 
 def resolve_budget(budget: str) -> str:
