@@ -230,3 +230,50 @@ def test_cli_train_then_eval(tmp_path):
     res = json.load(open(os.path.join(run_dir, "final_eval_protocol.json")))
     assert res["pooled"]["n"] == 8 and set(res["pooled"]) >= {"mean", "std", "median", "q25", "q75"}
     assert "gif" in res
+
+
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("inputs", ["image+state", "image", "state"])
+def test_critic_inputs_ablation(inputs):
+    """The critic-input ablation (paper Fig. 4): the critic's parameters show what it reads, and a
+    critic without the image gives the same Q for two observations that differ only in the image."""
+    from dmfd_jax.agents import make_agent
+    from dmfd_jax.env import Observation
+
+    c = resolve_config(TrainConfig(env="probe", obs_mode="image", agent=AgentConfig(hidden_dim=16,
+                                                                                    critic_inputs=inputs)))
+    agent = make_agent(c.agent, 2, True)
+    rng = np.random.default_rng(0)
+    obs = Observation(state=jnp.asarray(rng.normal(size=(3, 5)), jnp.float32),
+                      image=jnp.asarray(rng.integers(0, 255, (3, 16, 16, 3)), jnp.uint8))
+    st = agent.init(jax.random.PRNGKey(0), obs)
+    a = jnp.zeros((3, 2))
+    names = str(jax.tree_util.tree_structure(st.critic_params))
+    assert ("ImageEncoder" in names) == (inputs != "state")
+    q = agent.critic.apply(st.critic_params, obs, a)
+    q_img = agent.critic.apply(st.critic_params, obs.replace(image=255 - obs.image), a)
+    q_state = agent.critic.apply(st.critic_params, obs.replace(state=obs.state + 1.0), a)
+    assert bool(jnp.allclose(q, q_img)) == (inputs == "state")
+    assert bool(jnp.allclose(q, q_state)) == (inputs == "image")
+    with pytest.raises(ValueError, match="critic_inputs"):
+        make_agent(dataclasses.replace(c.agent, critic_inputs="depth"), 2, True)
+    if inputs == "image":
+        with pytest.raises(ValueError, match="needs image observations"):
+            make_agent(c.agent, 2, False)
+
+
+def test_demo_copies():
+    from dmfd_jax.train import get_demos, repeat_demos
+
+    c = small_config(demo_episodes=4, demo_copies=3)
+    env, params = make_probe(c.num_envs, "state")
+    demos, _ = get_demos(c, env, params)
+    one, _ = get_demos(dataclasses.replace(c, demo_copies=1), env, params)
+    n = one.action.shape[0]
+    assert demos.action.shape[0] == 3 * n
+    for k in range(3):
+        np.testing.assert_array_equal(demos.action[k * n:(k + 1) * n], one.action)
+    with pytest.raises(ValueError, match="demo_copies"):
+        small_config(demo_copies=0)
+    with pytest.raises(ValueError, match="demo_copies"):
+        repeat_demos(one, 0)

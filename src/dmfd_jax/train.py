@@ -82,6 +82,8 @@ class TrainConfig:
     """Pre-fill the buffer with demonstrations (None: preset; all but sac)."""
     demo_episodes: int | None = None
     """Expert episodes to generate when no demos_path is given (None: 8000 as the paper, or the budget's)."""
+    demo_copies: int = 1
+    """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
     """An .npz of demonstration transitions (dmfd_jax.train.save_demos format) instead of generating them."""
     buffer_capacity: int | None = None
@@ -197,7 +199,7 @@ def check_config(c: TrainConfig) -> None:
     if c.total_env_steps <= 0:
         raise ValueError(f"total_env_steps must be > 0, got {c.total_env_steps}")
     for name in ("num_envs", "num_seeds", "chunk_env_steps", "buffer_capacity", "eval_episodes",
-                 "keep_checkpoints"):
+                 "keep_checkpoints", "demo_copies"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
     for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes"):
@@ -612,7 +614,7 @@ def get_demos(config: TrainConfig, env, params, key=None):
             demo_env = dataclasses.replace(env, num_envs=min(max(config.demo_episodes, 1), 256))
             demos = jax.device_get(collect_demos(demo_env, params, key, max(config.demo_episodes, 1)))
         check_demos(demos, env)
-        return demos, rsi_bank_from_demos(env, demos)
+        return repeat_demos(demos, config.demo_copies), rsi_bank_from_demos(env, demos)
     from . import demos as demos_lib
 
     if config.demos_path:
@@ -621,7 +623,17 @@ def get_demos(config: TrainConfig, env, params, key=None):
         data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1))
     demos = transitions_from_dataset(data)
     check_demos(demos, env)
-    return demos, demos_lib.with_demos(params, data, env=env)
+    return repeat_demos(demos, config.demo_copies), demos_lib.with_demos(params, data, env=env)
+
+
+def repeat_demos(demos: Transition, copies: int) -> Transition:
+    """The demo rows ``copies`` times over (whole set after whole set, so a FIFO overwrites the copies of
+    the oldest rows first, as it would the rows themselves). RSI still draws from the distinct episodes."""
+    if copies == 1:
+        return demos
+    if copies < 1:
+        raise ValueError(f"demo_copies must be >= 1, got {copies}")
+    return jax.tree.map(lambda x: np.concatenate([np.asarray(x)] * copies, axis=0), demos)
 
 
 def transitions_from_dataset(data) -> Transition:

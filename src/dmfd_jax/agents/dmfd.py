@@ -48,7 +48,7 @@ from flax import struct
 from ..buffer import Transition, random_shift
 from ..env import Observation
 from . import losses
-from .networks import ACTIVATIONS, ENCODERS, Actor, ImageEncoder, TwinCritic
+from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS, Actor, ImageEncoder, TwinCritic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +63,9 @@ class AgentConfig:
     """Image encoder: 'paper' (4 conv 3x3/32/stride 1, flattened) or 'code' (conv stride 2 first, 50-d LN+tanh)."""
     feature_dim: int = 50
     """Feature size of the 'code' image encoder."""
+    critic_inputs: str = "image+state"
+    """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
+    'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""
     gamma: float = 0.9
     """Discount factor (paper 0.9; public code 0.99)."""
     tau: float = 0.005
@@ -183,6 +186,8 @@ def check_agent_config(c: AgentConfig) -> None:
         raise ValueError(f"unknown activation {c.activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if c.encoder not in ENCODERS:
         raise ValueError(f"unknown encoder {c.encoder!r}; valid: {', '.join(ENCODERS)}")
+    if c.critic_inputs not in CRITIC_INPUTS:
+        raise ValueError(f"unknown critic_inputs {c.critic_inputs!r}; valid: {', '.join(CRITIC_INPUTS)}")
     if c.compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"compute_dtype must be float32 or bfloat16, got {c.compute_dtype!r}")
     if not 0.0 <= c.entropy_weight <= 1.0:
@@ -252,7 +257,10 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
     dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
     actor = Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
                   c.log_std_min, c.log_std_max, dtype)
-    critic = TwinCritic(use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim, dtype)
+    if c.critic_inputs == "image" and not use_image:
+        raise ValueError("critic_inputs 'image' needs image observations (obs_mode 'image')")
+    critic = TwinCritic(use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim, dtype,
+                        inputs=c.critic_inputs)
     actor_tx = optax.chain(optax.add_decayed_weights(c.actor_weight_decay), optax.adam(c.actor_lr))
     critic_tx = optax.adam(c.critic_lr)
     alpha_tx = optax.adam(c.alpha_lr)

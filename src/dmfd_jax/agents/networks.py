@@ -93,8 +93,12 @@ class Actor(nn.Module):
         return mean, log_std
 
 
+CRITIC_INPUTS = ("image+state", "image", "state")
+
+
 class Critic(nn.Module):
-    """(obs, action) -> Q [B]. Image mode: concat(own encoder(image), state, action)."""
+    """(obs, action) -> Q [B]. Image mode: concat(own encoder(image), state, action); ``inputs``
+    drops the state ("image") or the image ("state") for the paper's critic-input ablation (Fig. 4)."""
 
     use_image: bool = False
     hidden_dim: int = 1024
@@ -102,11 +106,15 @@ class Critic(nn.Module):
     encoder: str = "paper"
     feature_dim: int = 50
     dtype: Any = jnp.float32
+    inputs: str = "image+state"
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
-        parts = [obs.state.astype(self.dtype), action.astype(self.dtype)]
-        if self.use_image:
+        image = self.use_image and self.inputs != "state"
+        parts = [action.astype(self.dtype)]
+        if not (image and self.inputs == "image"):
+            parts = [obs.state.astype(self.dtype)] + parts
+        if image:
             feat = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
             parts = [feat.astype(self.dtype)] + parts
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(jnp.concatenate(parts, axis=-1))
@@ -124,10 +132,11 @@ class TwinCritic(nn.Module):
     feature_dim: int = 50
     dtype: Any = jnp.float32
     num_critics: int = 2
+    inputs: str = "image+state"
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
         return ensemble(self.use_image, self.hidden_dim, self.activation, self.encoder, self.feature_dim,
-                        self.dtype)(obs, action)
+                        self.dtype, self.inputs)(obs, action)
