@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 ARGS   ?=
 
-.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render
+.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render bench-scaling
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -36,17 +36,21 @@ N   ?= 100
 experts: $(STAMP)
 	$(BIN)/python experiments/experts.py --env $(ENV) --episodes $(N) $(ARGS)
 
-# Train DMfD or a baseline: make train ENV=cloth_fold_diag [OBS=image ALGO=dmfd SEEDS=5 STEPS=...].
+# Train DMfD or a baseline: make train ENV=cloth_fold_diag [OBS=image ALGO=dmfd SEEDS=5 STEPS=... DEVICES=...].
+# SEEDS are vmapped in one program and split over DEVICES devices (default: all visible, reduced to a
+# count that divides SEEDS; a resumed run keeps its count).
 # On a CPU-only machine the default budget is the small 'cpu' one (minutes); on a GPU, the paper's.
 ALGO  ?= dmfd
 OBS   ?= state
 SEEDS ?= 1
+DEVICES ?=
 STEPS ?=
 RUN   ?= runs/$(ENV)_$(OBS)_$(ALGO)
 STEPS_ARG := $(if $(STEPS),--total-env-steps $(STEPS),)
+DEVICES_ARG := $(if $(DEVICES),--num-devices $(DEVICES),)
 train: $(STAMP)
 	$(BIN)/python experiments/train.py --env $(ENV) --algo $(ALGO) --obs-mode $(OBS) --num-seeds $(SEEDS) \
-		--run-dir $(RUN) $(STEPS_ARG) $(ARGS)
+		--run-dir $(RUN) $(STEPS_ARG) $(DEVICES_ARG) $(ARGS)
 
 # Evaluate a run's last checkpoint (the paper's protocol: 5 seeds x 20 episodes).
 CKPT ?= $(RUN)
@@ -59,3 +63,8 @@ bench-train: $(STAMP)
 
 bench-render: $(STAMP)
 	$(BIN)/python experiments/bench_render.py $(ARGS)
+
+# Seed throughput for 1..N devices (seeds sharded over a mesh); JSON to experiments/results/.
+# CPU check of the mechanics only: make bench-scaling ARGS="--host-devices 4"
+bench-scaling: $(STAMP)
+	$(BIN)/python experiments/bench_scaling.py $(ARGS)

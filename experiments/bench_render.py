@@ -50,6 +50,12 @@ class Config:
     warmup: int = 2
     out_dir: str = "experiments/results"
     """where bench_render_<device>.json goes; empty string: do not write"""
+    env_tasks: tuple[str, ...] = ("cloth_fold", "cloth_fold_diag")
+    """tasks whose whole env step is timed in state and in image mode (image_over_state); () = skip"""
+    env_batch: tuple[int, ...] = (1024,)
+    """batch sizes of the env-step comparison"""
+    env_steps: int = 20
+    """env steps per timed block of the env-step comparison"""
 
 
 def device_name() -> str:
@@ -98,8 +104,41 @@ def bench_one(cfg: Config, task: str, batch: int) -> dict:
             "grid": cfg.grid if task != "rope" else 41, "accel": cfg.accel, "median_s": med}
 
 
+def env_step_rate(task: str, obs_mode: str, batch: int, steps: int, repeats: int, cache_dir: str) -> float:
+    """Env-steps/s of the whole jitted env.step (simulator + observation; image mode also renders the
+    32x32 observation), ``steps`` steps per timed block after a warm-up, median over ``repeats``."""
+    from dmfd_jax.env import make
+
+    env, params = make(task, num_envs=batch, obs_mode=obs_mode, bank_size=8, cache_dir=cache_dir)
+    state, ts = env.reset(jax.random.key(0), params)
+    act = jax.random.uniform(jax.random.key(1), (batch, env.action_dim), minval=-1.0, maxval=1.0)
+    step = jax.jit(lambda st: env.step(jax.random.key(2), st, act, params))
+
+    def block(st):
+        for _ in range(steps):
+            st, ts = step(st)
+        jax.block_until_ready(ts.reward)
+        return st
+
+    state = block(state)  # compile + warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = block(state)
+        times.append(time.perf_counter() - t0)
+    return batch * steps / statistics.median(times)
+
+
+def bench_env(cfg: Config, task: str, batch: int, cache_dir: str) -> dict:
+    rates = {m: env_step_rate(task, m, batch, cfg.env_steps, max(3, cfg.repeats // 3), cache_dir)
+             for m in ("state", "image")}
+    return {"device": device_name(), "task": task, "batch": batch, "kind": "env_step",
+            "state_env_steps_per_s": rates["state"], "image_env_steps_per_s": rates["image"],
+            "image_over_state": rates["image"] / rates["state"], "env_steps_per_block": cfg.env_steps}
+
+
 def _key(r: dict) -> tuple:
-    return tuple(r.get(k) for k in ("task", "batch", "height", "width", "supersample", "grid", "accel"))
+    return tuple(r.get(k) for k in ("task", "batch", "height", "width", "supersample", "grid", "accel", "kind"))
 
 
 def main(cfg: Config) -> list[dict]:
@@ -114,6 +153,17 @@ def main(cfg: Config) -> list[dict]:
             records.append(r)
             print(f"{r['device']:<24} {task:<11} {b:>6} {r['frames_per_s']:>12.1f} "
                   f"{1e3 * r['median_s']:>10.2f}", flush=True)
+    if cfg.env_tasks:
+        import tempfile
+
+        print(f"{'device':<24} {'task':<16} {'batch':>6} {'state steps/s':>14} {'image steps/s':>14} {'ratio':>6}")
+        with tempfile.TemporaryDirectory() as cache:
+            for task in cfg.env_tasks:
+                for b in cfg.env_batch:
+                    r = bench_env(cfg, task, b, cache)
+                    records.append(r)
+                    print(f"{r['device']:<24} {task:<16} {b:>6} {r['state_env_steps_per_s']:>14.1f} "
+                          f"{r['image_env_steps_per_s']:>14.1f} {r['image_over_state']:>6.2f}", flush=True)
     if cfg.out_dir:
         dev = re.sub(r"[^A-Za-z0-9._-]+", "_", device_name())
         path = Path(cfg.out_dir) / f"bench_render_{dev}.json"

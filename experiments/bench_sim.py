@@ -116,6 +116,8 @@ def main(argv=None) -> int:
     batches = args.batches or ([1, 64, 1024, 4096] if gpu else [1, 16])
     ref_batches = args.reference_batches or ([1, 64] if gpu else [1])
     min_time = args.min_time or (1.0 if gpu else 2.0)
+    out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"bench_sim_{dev}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     records = []
     print(f"device={dev} jax={jax.__version__} python={platform.python_version()}", flush=True)
     print(f"{'task':16s} {'res':>5s} {'batch':>6s} {'backend':>7s} {'env-steps/s':>14s}", flush=True)
@@ -140,9 +142,7 @@ def main(argv=None) -> int:
                        "jax": jax.__version__}
                 records.append(rec)
                 print(f"{task:16s} {res:5d} {batch:6d} {backend:>7s} {rate:14.1f}", flush=True)
-    out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"bench_sim_{dev}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(records, indent=1) + "\n")
+                out.write_text(json.dumps(records, indent=1) + "\n")  # after each record: a cut-off run keeps its rows
     print(f"wrote {out}")
     return 0
 

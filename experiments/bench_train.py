@@ -53,13 +53,18 @@ class BenchArgs:
     """Replay capacity."""
     demo_episodes: int = 100
     """Demo episodes pre-filled."""
+    algo: str = "dmfd"
+    """Algorithm preset."""
+    out_dir: str = "experiments/results"
+    """Folder of the JSON records."""
     tag: str = ""
-    """Suffix of the output file name."""
+    """Suffix of the output file name (default: the device)."""
 
 
 def main(a: BenchArgs) -> dict:
     cfg = resolve_config(TrainConfig(
-        env=a.env, obs_mode=a.obs_mode, num_envs=a.num_envs, num_seeds=a.num_seeds, chunk_env_steps=a.chunk_env_steps,
+        env=a.env, algo=a.algo, obs_mode=a.obs_mode, num_envs=a.num_envs, num_seeds=a.num_seeds,
+        chunk_env_steps=a.chunk_env_steps,
         total_env_steps=a.chunk_env_steps * (a.chunks + 1), buffer_capacity=a.buffer_capacity,
         demo_episodes=a.demo_episodes, progress=False, tensorboard=False,
         agent=AgentConfig(hidden_dim=a.hidden_dim, batch_size=a.batch_size, encoder=a.encoder,
@@ -85,16 +90,31 @@ def main(a: BenchArgs) -> dict:
         times.append(time.perf_counter() - t)
     dt = float(np.median(times))
     updates = cfg.chunk_env_steps * cfg.updates_per_step * cfg.num_seeds
-    rec = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
-           "host": platform.node(), "args": dataclasses.asdict(a), "first_chunk_s (compile + run)": t_compile,
-           "chunk_s_median": dt, "updates_per_s": updates / dt,
-           "env_steps_per_s": cfg.chunk_env_steps * cfg.num_seeds / dt,
-           "critic_loss": float(np.mean(jax.device_get(m["critic_loss"])))}
-    print(json.dumps(rec, indent=2))
-    os.makedirs("experiments/results", exist_ok=True)
-    tag = a.tag or f"{a.env}_{a.obs_mode}_{a.compute_dtype}_{jax.devices()[0].platform}"
-    with open(f"experiments/results/bench_train_{tag}.json", "w") as f:
-        json.dump(rec, f, indent=2)
+    # The paper's protocol per seed (3M state / 1M image env steps), projected from the timed chunks:
+    # env steps per seed over the measured per-seed rate (all seeds run together, so seeds don't add time).
+    protocol_steps = 1_000_000 if a.obs_mode == "image" else 3_000_000
+    timed = a.chunks * cfg.chunk_env_steps
+    dev = jax.devices()[0]
+    rec = {"device": str(dev.device_kind), "platform": dev.platform, "host": platform.node(), "algo": a.algo,
+           "env": a.env, "obs": a.obs_mode, "seeds": a.num_seeds, "steps": timed,
+           "updates_per_s": updates / dt, "env_steps_per_s": cfg.chunk_env_steps * cfg.num_seeds / dt,
+           "protocol_minutes": protocol_steps / (cfg.chunk_env_steps / dt) / 60.0,
+           "protocol_minutes_kind": f"projected from {timed} timed env steps per seed "
+                                    f"({100 * timed / protocol_steps:.2f} % of the protocol)",
+           "args": dataclasses.asdict(a), "first_chunk_s (compile + run)": t_compile, "chunk_s_median": dt,
+           "chunk_s_all": times, "critic_loss": float(np.mean(jax.device_get(m["critic_loss"]))),
+           "jax": jax.__version__}
+    print(json.dumps({k: v for k, v in rec.items() if k not in ("args", "chunk_s_all")}))
+    os.makedirs(a.out_dir, exist_ok=True)
+    tag = a.tag or dev.platform
+    path = os.path.join(a.out_dir, f"bench_train_{tag}.json")
+    records = []
+    if os.path.exists(path):  # one file per device: records of other settings are kept
+        with open(path) as f:
+            old = json.load(f)
+        records = [r for r in (old if isinstance(old, list) else [old]) if r.get("args") != rec["args"]]
+    with open(path, "w") as f:
+        json.dump(records + [rec], f, indent=1)
     return rec
 
 

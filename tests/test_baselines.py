@@ -74,7 +74,19 @@ def test_presets_and_unknown_algo():
     assert (drq.target_augs, drq.q_augs, drq.batch_size, drq.actor_lr, drq.critic_lr, drq.tau, drq.learn_alpha) == (
         2, 2, 128, 1e-3, 1e-3, 0.01, True)
     curl = resolve_agent_config(AgentConfig(), "sac_curl")
-    assert (curl.curl_weight, curl.encoder_tau, curl.encoder) == (1.0, 0.05, "code")
+    assert (curl.curl_weight, curl.encoder_tau, curl.encoder, curl.actor_lr) == (1.0, 0.05, "code", 3e-4)
+    assert resolve_agent_config(AgentConfig(), "sac_curl", "cloth_fold").actor_lr == 1e-4
+    # the SAC family's published settings (reference_setup.md §9), incl. the per-task lr and trainer values
+    for algo in ("sac", "sac_lfd", "sac_bc", "sac_drq"):
+        a = resolve_agent_config(AgentConfig(), algo, "straighten_rope")
+        assert (a.batch_size, a.gamma, a.tau, a.actor_lr, a.actor_update_every, a.learn_alpha, a.entropy_alpha) == (
+            128, 0.99, 0.01, 1e-3, 2, True, 0.1), algo
+        cfg = resolve_config(TrainConfig(env="straighten_rope", algo=algo, obs_mode="image", budget="paper"))
+        assert (cfg.buffer_capacity, cfg.random_steps) == (100_000, 1000), algo
+    assert resolve_agent_config(AgentConfig(), "sac", "cloth_fold_diag").actor_lr == 5e-4
+    dm = resolve_config(TrainConfig(env="cloth_fold", algo="dmfd", budget="paper"))
+    assert (dm.agent.gamma, dm.agent.batch_size, dm.agent.actor_update_every, dm.random_steps, dm.buffer_capacity) == (
+        0.9, 256, 1, 0, 2_000_000)
     assert resolve_agent_config(AgentConfig(batch_size=64), "sac_drq").batch_size == 64  # user wins
     assert resolve_agent_config(AgentConfig(), "sac_bc").bc_pretrain_steps > 0
     assert resolve_agent_config(AgentConfig(), "dmfd").target_augs == 0  # the paper's presets are unchanged
@@ -99,6 +111,47 @@ def _image_batch(b=8, size=16, seed=0):
                       truncated=jnp.zeros(b, bool), is_demo=jnp.zeros(b, bool))
 
 
+def test_actor_update_every():
+    """SAC's actor / temperature / target critics move on steps 0, 2, 4, ... only; the critics every step."""
+    c = resolve_agent_config(AgentConfig(hidden_dim=16, batch_size=8), "sac")
+    assert c.actor_update_every == 2
+    agent = make_agent(c, 2, False)
+    b = _image_batch()
+    batch = b.replace(obs=b.obs.replace(image=None), next_obs=b.next_obs.replace(image=None))
+    upd = jax.jit(agent.update)
+    s0 = agent.init(jax.random.PRNGKey(0), batch.obs)
+    s1, _ = upd(s0, batch, jax.random.PRNGKey(1))
+    s2, _ = upd(s1, batch, jax.random.PRNGKey(2))
+    def same(a, b):
+        return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    assert not same(s0.actor_params, s1.actor_params) and same(s1.actor_params, s2.actor_params)
+    assert float(s0.log_alpha) != float(s1.log_alpha) and float(s1.log_alpha) == float(s2.log_alpha)
+    assert not same(s0.target_critic_params, s1.target_critic_params)
+    assert same(s1.target_critic_params, s2.target_critic_params)
+    assert not same(s1.critic_params, s2.critic_params) and int(s2.steps) == 2
+    with pytest.raises(ValueError, match="actor_update_every"):
+        make_agent(dataclasses.replace(c, actor_update_every=0), 2, False)
+
+
+def test_random_steps_act_uniformly():
+    """The first random_steps env steps ignore the policy (SAC's seed steps)."""
+    c = resolve_config(TrainConfig(env="probe", algo="sac", num_envs=4, total_env_steps=8, chunk_env_steps=8,
+                                   random_steps=4, updates_per_step=0.0, buffer_capacity=64, eval_every=0,
+                                   progress=False,
+                                   tensorboard=False, agent=AgentConfig(hidden_dim=16, batch_size=8)))
+    assert c.random_steps == 4
+    env, params = make_probe(4, "state")
+    fns = make_train(c, env, params, None)
+    runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, None)
+    runner, _ = jax.jit(fns.train_chunk)(runner, params)
+    rows = jax.tree.map(lambda x: x[:8], runner.buffer.data)  # 2 iterations x 4 envs
+    # no updates: the policy is the initial one, sigma = e^-3, so its actions lie near its mean
+    dev = np.abs(np.asarray(rows.action) - np.asarray(fns.agent.act(runner.agent.actor_params, rows.obs)))
+    assert dev[4:].max() < 0.25 and dev[:4].mean() > 0.3, dev
+    with pytest.raises(ValueError, match="random_steps"):
+        resolve_config(dataclasses.replace(c, random_steps=-1))
+
+
 @pytest.mark.parametrize("algo", ["sac_drq", "sac_curl"])
 def test_image_baseline_update(algo):
     c = resolve_agent_config(AgentConfig(hidden_dim=32, batch_size=8), algo)
@@ -108,6 +161,14 @@ def test_image_baseline_update(algo):
     s1, m = jax.jit(agent.update)(s0, batch, jax.random.PRNGKey(1))
     assert all(np.isfinite(float(v)) for v in m.values())
     assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(s1))
+    if algo == "sac_drq":  # the actor acts through the first critic's (updated) encoder
+        assert c.actor_encoder == "critic"
+        want = jax.tree.map(lambda x: x[0], s1.critic_params["params"]["VmapCritic_0"]["ImageEncoder_0"])
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(s1.actor_params["params"]["ImageEncoder_0"]),
+                        strict=True):
+            np.testing.assert_array_equal(a, b)
+        with pytest.raises(ValueError, match="actor_encoder"):
+            make_agent(dataclasses.replace(c, critic_inputs="state"), 2, True)
     if algo == "sac_curl":
         assert "curl_loss" in m and float(m["curl_loss"]) > 0
         assert not bool(jnp.array_equal(s0.aux["w"], s1.aux["w"]))
@@ -136,13 +197,18 @@ def test_image_baseline_update(algo):
 
 
 # ------------------------------------------------------------------------------------------------
-def _setup(algo, obs_mode="state", **agent_kw):
+def _setup(algo, obs_mode="state", after=None, **agent_kw):
+    """``agent_kw`` go in before the preset (it fills only fields left at their defaults); ``after``
+    replaces agent fields of the resolved config (for values equal to a default, e.g. gamma 0.9)."""
     base = dict(hidden_dim=64, batch_size=64, actor_lr=1e-3, critic_lr=1e-3)
     base.update(agent_kw)
     c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode=obs_mode, num_envs=4, total_env_steps=1000,
                                    chunk_env_steps=1000, demo_episodes=16, buffer_capacity=4000, eval_every=0,
+                                   random_steps=100,
                                    eval_episodes=16, checkpoint_every=0, progress=False, tensorboard=False,
                                    agent=AgentConfig(**base)))
+    if after:
+        c = dataclasses.replace(c, agent=dataclasses.replace(c.agent, **after))
     env, params = make_probe(4, obs_mode, image_size=16)
     demos = None
     if c.use_demos:
@@ -157,8 +223,8 @@ def _phat(fns, runner, params):
     return float(jax.jit(fns.evaluate)(runner, jax.random.PRNGKey(5), params)["normalized_performance"].mean())
 
 
-def _train(algo, chunks, obs_mode="state", **agent_kw):
-    c, fns, params, demos = _setup(algo, obs_mode, **agent_kw)
+def _train(algo, chunks, obs_mode="state", after=None, **agent_kw):
+    c, fns, params, demos = _setup(algo, obs_mode, after, **agent_kw)
     runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
     first = _phat(fns, runner, params)
     chunk = jax.jit(fns.train_chunk)
@@ -192,12 +258,21 @@ def test_sac_bc_starts_from_bc_actor():
     assert _phat(fns, r, params) > p_rand + 0.4
 
 
+@pytest.mark.parametrize("algo", ["awac", "sac", "sac_lfd"])
+def test_state_baselines_improve_on_probe(algo):
+    """One 1,000-step chunk on the state probe: each RL configuration beats its first evaluation."""
+    *_, first, last, m = _train(algo, 1)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert last > first + 0.3, (first, last)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="image SAC on the 16 px probe was seen to settle on a constant action within 1000 "
-                          "steps; learning not yet demonstrated on CPU", strict=False)
 @pytest.mark.parametrize("algo", ["sac_drq", "sac_curl"])
 def test_image_baselines_learn_probe(algo):
-    *_, first, last, m = _train(algo, 3, "image", hidden_dim=64, batch_size=32)
+    """Pixels only for the actor (16 px probe images, in-update random shifts): 2,000 env steps, with
+    gamma 0.9 for the 10-step probe (the presets' 0.99 is for 75-step tasks; with it sac_curl was seen
+    at -0.23 -> -0.05 after 2 chunks, sac_drq at -0.34 -> 0.47)."""
+    *_, first, last, m = _train(algo, 2, "image", after=dict(gamma=0.9), hidden_dim=64, batch_size=32)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert last > first + 0.3, (first, last)
 

@@ -1,21 +1,41 @@
 #!/usr/bin/env bash
-# On the GPU machine (device tool), after .devwarp/b/unpack.sh: the simulator's GPU tests and
-# benchmarks. Usage: bash experiments/device/gpu_sim.sh [tests|bench|study|render|all]
+# On the GPU machine (device tool), after .devwarp/b/unpack.sh: the GPU tests and benchmarks.
+# Usage: bash experiments/device/gpu_sim.sh [tests|bench|study|render|train_state|train_image|train|all]...
+# Pure-Python wheels the machine lacks (tyro, tensorboardX), carried in .devwarp/py, are unpacked into /tmp/site.
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-what=${1:-all}
+if [[ -d .devwarp/py ]]; then
+  for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-if [[ $what == tests || $what == all ]]; then
-  python3 -m pytest -q -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py tests/test_sim_physics.py \
-    tests/test_render.py 2>&1 | tail -n 25 | tee "$OUT/tests_gpu.txt"
-fi
-if [[ $what == bench || $what == all ]]; then
-  python3 experiments/bench_sim.py ${BENCH_ARGS:-} --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
-fi
-if [[ $what == study || $what == all ]]; then
-  python3 experiments/resolution_study.py --out "$OUT/resolution_study_gpu.json" 2>&1 | tee "$OUT/study.txt"
-fi
-if [[ $what == render || $what == all ]]; then
-  python3 experiments/bench_render.py ${RENDER_ARGS:-} --out-dir "$OUT" 2>&1 | tee "$OUT/bench_render.txt"
-fi
+# every section under its own limit (seconds), so one slow part cannot eat a 10-minute command
+T=${SECTION_LIMIT:-240}
+python3() { timeout "$T" /usr/bin/env python3 "$@"; }
+for what in "${@:-all}"; do
+  if [[ $what == tests || $what == all ]]; then
+    python3 -m pytest -q -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py tests/test_sim_physics.py \
+      tests/test_render.py 2>&1 | tail -n 25 | tee "$OUT/tests_gpu.txt"
+  fi
+  if [[ $what == bench || $what == all ]]; then
+    python3 experiments/bench_sim.py ${BENCH_ARGS:-} --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
+  fi
+  if [[ $what == study || $what == all ]]; then
+    python3 experiments/resolution_study.py --out "$OUT/resolution_study_gpu.json" 2>&1 | tee "$OUT/study.txt"
+  fi
+  if [[ $what == render || $what == all ]]; then
+    python3 experiments/bench_render.py ${RENDER_ARGS:-} --out-dir "$OUT" 2>&1 | tee "$OUT/bench_render.txt"
+  fi
+  # the trainer's speed on the probe env (agent cost) at the paper's sizes, each timed over >= 5 % of its protocol
+  B="python3 experiments/bench_train.py --out-dir $OUT --tag gpu"
+  if [[ $what == train_state || $what == train || $what == all ]]; then
+    $B --num-seeds 1 --chunk-env-steps 50000 --chunks 3 2>&1 | tail -n 1 | tee -a "$OUT/bench_train.txt"
+    $B --num-seeds 5 --chunk-env-steps 50000 --chunks 3 --compute-dtype bfloat16 2>&1 | tail -n 1 \
+      | tee -a "$OUT/bench_train.txt"
+    $B --num-seeds 5 --chunk-env-steps 50000 --chunks 3 2>&1 | tail -n 1 | tee -a "$OUT/bench_train.txt"
+  fi
+  if [[ $what == train_image || $what == train || $what == all ]]; then
+    $B --obs-mode image --num-seeds 1 --chunk-env-steps 10000 --chunks 5 --compute-dtype bfloat16 2>&1 | tail -n 1 \
+      | tee -a "$OUT/bench_train.txt"
+  fi
+done

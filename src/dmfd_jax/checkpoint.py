@@ -12,6 +12,10 @@ A checkpoint (``<dir>/<env_step>/``) is self-describing: it holds
 
 Saving is synchronous on purpose: the trainer donates the runner state to the next chunk, and an
 asynchronous save could still be reading those buffers.
+
+Sharded state (seeds split over a device mesh, :mod:`dmfd_jax.parallel`) is saved as one global
+array per leaf (Orbax writes each device's shard), so a checkpoint does not depend on the device
+count that wrote it: :meth:`Checkpointer.restore` places it onto whatever sharding it is given.
 """
 
 from __future__ import annotations
@@ -132,8 +136,20 @@ class Checkpointer:
         except Exception as err:  # noqa: BLE001 - any Orbax failure means an unreadable checkpoint
             raise CheckpointError(f"checkpoint {self.step_dir(step)}: cannot read config ({err})") from err
 
-    def _restore_item(self, step: int, name: str, target: Any) -> Any:
-        abstract = jax.tree.map(_abstract, target)
+    def _restore_item(self, step: int, name: str, target: Any, sharding: Any = None) -> Any:
+        if sharding is None:
+            abstract = jax.tree.map(_abstract, target)
+        elif isinstance(sharding, jax.sharding.Sharding):
+            abstract = jax.tree.map(lambda x: _abstract(x, sharding), target)
+        else:  # a pytree of shardings, one per leaf of target
+            abstract = jax.tree.map(_abstract, target, sharding)
+        for path, x in jax.tree_util.tree_leaves_with_path(abstract):
+            try:
+                x.sharding.shard_shape(x.shape)
+            except ValueError as err:  # e.g. 6 seeds onto 4 devices: Orbax's own error is far from the cause
+                raise CheckpointError(f"checkpoint {self.step_dir(step)}: cannot place {name}"
+                                      f"{jax.tree_util.keystr(path)} of shape {x.shape} on {x.sharding} "
+                                      f"({str(err).splitlines()[0] if str(err) else type(err).__name__})") from err
         try:
             out = self._mngr.restore(step, args=ocp.args.Composite(**{name: ocp.args.StandardRestore(abstract)}))
         except Exception as err:  # noqa: BLE001
@@ -143,10 +159,12 @@ class Checkpointer:
         return out[name]
 
     def restore(self, target: Any, step: int | None = None, config: dict | None = None,
-                ignore: tuple[str, ...] = ()) -> tuple[Any, dict, int]:
+                ignore: tuple[str, ...] = (), sharding: Any = None) -> tuple[Any, dict, int]:
         """``(state, saved_config, step)``; ``target`` gives the tree structure, shapes and dtypes
         (arrays or ``jax.ShapeDtypeStruct``). With ``config``, fields other than ``ignore`` must match
-        the saved config."""
+        the saved config. ``sharding`` (one :class:`jax.sharding.Sharding` for every leaf, or a pytree
+        of them like ``target``) places the restored arrays, e.g. seeds split over this run's mesh,
+        whatever mesh saved them; None: the target's own shardings, else the first device."""
         step = self._resolve_step(step)
         saved = self.read_config(step)
         if config is not None:
@@ -154,18 +172,22 @@ class Checkpointer:
             if diff:
                 raise CheckpointError(f"checkpoint {self.step_dir(step)} was saved with another config "
                                       f"({'; '.join(diff)}); use another run_dir or --no-resume")
-        return self._restore_item(step, "state", target), saved, step
+        return self._restore_item(step, "state", target, sharding), saved, step
 
-    def restore_policy(self, target: Any, step: int | None = None) -> tuple[Any, int]:
+    def restore_policy(self, target: Any, step: int | None = None, sharding: Any = None) -> tuple[Any, int]:
         step = self._resolve_step(step)
         self.verify(step)
-        return self._restore_item(step, "policy", target), step
+        return self._restore_item(step, "policy", target, sharding), step
 
     def close(self) -> None:
         self._mngr.close()
 
 
-def _abstract(x):
+def _abstract(x, sharding: Any = None):
+    """The Orbax restore target of one leaf: its shape and dtype on ``sharding`` (None: the leaf's own
+    sharding, else the first device)."""
+    if sharding is not None:
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
     if isinstance(x, jax.ShapeDtypeStruct):
         if getattr(x, "sharding", None) is None:
             return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(jax.devices()[0]))

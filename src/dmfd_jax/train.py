@@ -9,7 +9,8 @@
 
 Env params and demos are explicit arguments (not closures), so large arrays (RSI banks, demo
 images) are never baked into the compiled program as constants; ``in_axes=None`` shares them across
-seeds. :func:`train` is the outer Python loop.
+seeds. :func:`train` is the outer Python loop; :func:`jitted_train` splits the seed axis over
+``num_devices`` devices (:mod:`dmfd_jax.parallel`: each device runs the vmap above on its seeds).
 
 One *iteration* = every one of ``num_envs`` envs takes one step (the transitions go to the buffer,
 finished envs are reset, with RSI where a Bernoulli(rsi_prob) draw says so), then
@@ -26,7 +27,6 @@ import math
 import time
 from typing import Any, NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +43,7 @@ from .agents.dmfd import (
 )
 from .buffer import BufferState, Transition, make_buffer
 from .env import TimeStep
+from .parallel import put_replicated, put_seeds, resolve_num_devices, seed_mesh, seed_sharding, vmap_seeds
 
 PROBE_ENVS = ("probe", "probe_state")  # accepted until the real tasks land (probe_state: state-only)
 
@@ -72,6 +73,9 @@ class TrainConfig:
     """Env steps per jitted chunk (per seed); logging, evaluation and checkpoints happen between chunks."""
     num_seeds: int = 1
     """Independent seeds trained in one vmapped program."""
+    num_devices: int | None = None
+    """Devices the seeds are split over, num_seeds / num_devices each (None: every visible device,
+    reduced to the largest count that divides num_seeds). A resumed run must use the same count."""
     seed: int = 0
     """Base random seed (seed i of the run uses split(PRNGKey(seed), num_seeds)[i])."""
     horizon: int | None = None
@@ -87,7 +91,9 @@ class TrainConfig:
     demos_path: str | None = None
     """An .npz of demonstration transitions (dmfd_jax.train.save_demos format) instead of generating them."""
     buffer_capacity: int | None = None
-    """Replay capacity in transitions (None: 2M state, 600k image as in the reference)."""
+    """Replay capacity in transitions (None: the preset's, else 2M state, 600k image as in the reference)."""
+    random_steps: int | None = None
+    """First env steps (per seed) taken with uniformly random actions (None: preset; SAC baselines 1,000)."""
     protect_demos: bool = False
     """Never overwrite demo rows (the reference's FIFO overwrites them, oldest first)."""
     crop_pad: int = 2
@@ -115,6 +121,12 @@ class TrainConfig:
 
 
 # Fields that may change between a run and its resumption (they do not shape the runner state).
+# num_devices is NOT one, although each seed runs the same ops on the same keys whatever the split:
+# a device's vmap batches num_seeds / num_devices seeds, and XLA reduces and fuses a batch of 1, 2
+# or 4 differently (measured on CPU, tests/test_sharding.py: after 200 env steps the parameters agree
+# to ~1e-7 relative, the Adam moments to ~1e-6; training amplifies that). A resume keeps the device
+# count, so it continues bit for bit (train() says so in one line when the count differs; the
+# Checkpointer itself can restore onto any mesh).
 RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
                     "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes")
 
@@ -184,12 +196,15 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
     if config.use_demos is None:
         fill["use_demos"] = preset.use_demos
     if config.buffer_capacity is None:
-        fill["buffer_capacity"] = 600_000 if image else 2_000_000
+        fill["buffer_capacity"] = preset.train.get("buffer_capacity", 600_000 if image else 2_000_000)
+    if config.random_steps is None:
+        fill["random_steps"] = preset.train.get("random_steps", 0)
     if config.demo_episodes is None:
         fill["demo_episodes"] = 8000
     if config.run_dir is None:
         fill["run_dir"] = f"runs/{config.env}_{config.obs_mode}_{config.algo}_seed{config.seed}"
-    fill["agent"] = resolve_agent_config(config.agent, config.algo)
+    fill["agent"] = resolve_agent_config(config.agent, config.algo, config.env)
+    fill["num_devices"] = resolve_num_devices(config.num_devices, config.num_seeds)
     c = dataclasses.replace(config, **fill)
     check_config(c)
     return c
@@ -202,7 +217,7 @@ def check_config(c: TrainConfig) -> None:
                  "keep_checkpoints", "demo_copies"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
-    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes"):
+    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes", "random_steps"):
         if getattr(c, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
     if c.chunk_env_steps % c.num_envs:
@@ -216,6 +231,8 @@ def check_config(c: TrainConfig) -> None:
         raise ValueError("RSI (rsi_prob > 0) restarts from demo states: it needs use_demos")
     if (ALGOS[c.algo].demo_only or c.agent.bc_pretrain_steps > 0) and not c.use_demos:
         raise ValueError(f"ALGO {c.algo!r} learns from demonstrations: it needs use_demos")
+    if c.num_devices is not None:  # None: resolved where the programs are built (train_mesh)
+        resolve_num_devices(c.num_devices, c.num_seeds)
     check_agent_config(c.agent)
 
 
@@ -360,6 +377,9 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
 
         # STEP ENV
         action = jnp.clip(agent.act(runner.agent.actor_params, ts.obs, k_act), -1.0, 1.0)
+        if c.random_steps > 0:  # SAC's seed steps: uniform actions before the policy acts
+            uniform = jax.random.uniform(jax.random.fold_in(k_act, 1), action.shape, minval=-1.0, maxval=1.0)
+            action = jnp.where(runner.env_steps < c.random_steps, uniform, action)
         env_state, ts_next = env.step(k_step, runner.env_state, action, params)
         transition = Transition(obs=ts.obs, action=action, reward=ts_next.reward, next_obs=ts_next.obs,
                                 terminated=ts_next.terminated, truncated=ts_next.truncated,
@@ -444,28 +464,59 @@ def jitted_train(config: TrainConfig, env, eval_env=None):
     * ``train_chunk(runner, params) -> (runner, metrics [S])`` (donates ``runner``)
     * ``evaluate(runner, eval_keys [S, 2], params) -> {p_hat, return} [S, E_eval]``
 
-    Memoised on (config without its resumable fields, env[, eval_env]): a resumed or repeated run in
-    the same process reuses the compiled programs. ``train_chunk`` carries a retrace guard
-    (``chex.assert_max_traces(n=1)``): a second trace of the same program is a bug (it would
-    recompile the whole chunk)."""
-    key = dataclasses.replace(config, **_NEUTRAL)
+    The seed axis is split over :func:`train_mesh` (``config.num_devices``): each device runs the
+    vmap on its ``S / num_devices`` seeds (:func:`dmfd_jax.parallel.vmap_seeds`), and every output
+    stays split that way. Host arrays and uncommitted device arrays are moved by jit; arrays committed
+    to other devices are jit's "incompatible devices" error, so :func:`train` places everything once
+    up front (:func:`dmfd_jax.parallel.put_seeds`, :func:`~dmfd_jax.parallel.put_replicated`).
+
+    Memoised on (config without its resumable fields, env[, eval_env], device count): a resumed or
+    repeated run in the same process reuses the compiled programs. ``train_chunk`` carries a retrace
+    guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it would recompile
+    the whole chunk)."""
+    key = dataclasses.replace(config, **_NEUTRAL, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
     init_v, chunk_v = _jitted_init_chunk(key, env)
     return init_v, chunk_v, _jitted_eval(key, env, eval_env)
+
+
+def train_mesh(config: TrainConfig):
+    """The 1-D device mesh the seeds of ``config`` are split over."""
+    return seed_mesh(resolve_num_devices(config.num_devices, config.num_seeds))
+
+
+def max_traces(fn, n: int = 1):
+    """``fn`` that raises AssertionError when traced more than ``n`` times (as
+    ``chex.assert_max_traces``, but counted per wrapper: chex keys its counter on the call stack and
+    source at wrapping time, so every program built from one call site, one per device count or per
+    config of a sweep, would share one counter and the second compile would trip it)."""
+    traces = 0
+
+    @functools.wraps(fn)
+    def guarded(*args, **kwargs):
+        nonlocal traces
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            traces += 1
+            if traces > n:
+                raise AssertionError(f"{fn.__name__} traced {traces} times (max {n}): its jitted program recompiles")
+        return fn(*args, **kwargs)
+
+    return guarded
 
 
 @functools.lru_cache(maxsize=8)
 def _jitted_init_chunk(config: TrainConfig, env):
     fns = make_train(config, env, None, None, None, check=False)
-    init_v = jax.jit(jax.vmap(fns.init, in_axes=(0, None, None)))
-    chunk = chex.assert_max_traces(fns.train_chunk, n=1)
-    chunk_v = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
+    mesh = seed_mesh(config.num_devices)
+    init_v = jax.jit(vmap_seeds(fns.init, mesh, in_axes=(0, None, None)))
+    chunk = max_traces(fns.train_chunk, n=1)
+    chunk_v = jax.jit(vmap_seeds(chunk, mesh, in_axes=(0, None)), donate_argnums=0)
     return init_v, chunk_v
 
 
 @functools.lru_cache(maxsize=8)
 def _jitted_eval(config: TrainConfig, env, eval_env):
     fns = make_train(config, env, None, None, eval_env, check=False)
-    return jax.jit(jax.vmap(fns.evaluate, in_axes=(0, 0, None)))
+    return jax.jit(vmap_seeds(fns.evaluate, seed_mesh(config.num_devices), in_axes=(0, 0, None)))
 
 
 def _host_scalars(tree) -> dict:
@@ -477,6 +528,23 @@ def _host_scalars(tree) -> dict:
     return out
 
 
+def _shape_of(x) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(np.shape(x), x.dtype)
+
+
+def _check_resume_devices(checkpointer, c: TrainConfig) -> None:
+    """One-line CheckpointError when the latest checkpoint split the seeds over another device count
+    (see RESUMABLE_FIELDS: the split changes per-seed results in the last bits)."""
+    from .checkpoint import CheckpointError
+
+    saved = checkpointer.read_config().get("num_devices") or 1  # saved before sharding existed: one device
+    if saved != c.num_devices:
+        raise CheckpointError(f"checkpoint in {checkpointer.directory} split the {c.num_seeds} seeds over {saved} "
+                              f"device(s), this run over {c.num_devices}: a resume keeps the split (it changes "
+                              f"results in the last bits); set num_devices={saved}, or use another run_dir or "
+                              "--no-resume")
+
+
 def _crossed(prev_steps: int, steps: int, every: int) -> bool:
     return every > 0 and steps // every > prev_steps // every
 
@@ -485,23 +553,32 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
           checkpointer=None, stop_after_chunks: int | None = None) -> TrainResult:
     """The outer loop: init (or resume), then chunks; between chunks log, evaluate and checkpoint.
     ``stop_after_chunks`` stops early (as an interruption would; used by the resume test)."""
-    c = config
+    # the device count actually used goes into the checkpoints' config (a resume must keep it)
+    c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
     demos_arg = demos if c.use_demos else None
     make_train(c, env, params, demos_arg, eval_env)  # checks (cheap, before anything compiles)
     init_v, chunk_v, eval_v = jitted_train(c, env, eval_env)
-    keys = seed_keys(c)
+    mesh = train_mesh(c)
+    # Params placed once on the mesh: a host (or device-0) array would otherwise be copied to every
+    # device at each chunk. Seed keys are split like the runner state they seed. Demos only feed
+    # init: copied to the devices for that call alone (they can be GBs of images; the buffers keep them).
+    params = put_replicated(params, mesh)
+    keys = put_seeds(seed_keys(c), mesh)
     total_chunks = num_chunks(c)
     start_chunk = 0
     runner = None
     if checkpointer is not None and c.resume and checkpointer.latest_step() is not None:
-        target = jax.eval_shape(init_v, keys, params, demos_arg)
-        runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c),
-                                                       ignore=RESUMABLE_FIELDS)
+        _check_resume_devices(checkpointer, c)
+        target = jax.eval_shape(init_v, keys, params, jax.tree.map(_shape_of, demos_arg))
+        runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c), sharding=seed_sharding(mesh),
+                                                       ignore=RESUMABLE_FIELDS + ("num_devices",))
         start_chunk = step // c.chunk_env_steps
         if logger is not None:
             logger.message(f"resumed from checkpoint at env step {step} ({checkpointer.directory})")
     if runner is None:
-        runner = init_v(keys, params, demos_arg)
+        runner = init_v(keys, params, put_replicated(demos_arg, mesh))
+    if logger is not None and mesh.size > 1:
+        logger.message(f"{c.num_seeds} seeds split over {mesh.size} devices ({c.num_seeds // mesh.size} per device)")
     history: list = []
     if logger is not None:
         logger.start(total=total_chunks * c.chunk_env_steps, initial=start_chunk * c.chunk_env_steps)
@@ -522,7 +599,7 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
         m["updates_per_s"] = c.chunk_env_steps * c.updates_per_step * c.num_seeds / dt
         last = chunks_done == total_chunks
         if _crossed(prev, steps, c.eval_every) or last:
-            ev = jax.device_get(eval_v(runner, eval_keys(c, chunk), params))
+            ev = jax.device_get(eval_v(runner, put_seeds(eval_keys(c, chunk), mesh), params))
             phat = np.asarray(ev["normalized_performance"])  # [seeds, episodes]
             rec = {"env_steps": steps, **{f"eval_{k}": v for k, v in episode_stats(phat).items()},
                    "eval_return": float(np.mean(ev["return"])),

@@ -20,14 +20,20 @@ Presets (``PRESETS``): the differences between the algorithms are only these kno
 | sac     | 1   | learned, init 0.1| yes               | yes                  | no    | 0           |
 | sac_lfd | 1   | learned, init 0.1| yes               | yes                  | yes   | 0           |
 
+The SAC presets also carry the SAC reference's own settings (§9): batch 128, gamma 0.99, critic tau
+0.01, actor / temperature / targets updated every 2nd step, lr 1e-3 (5e-4 on the cloth tasks), a 100k
+buffer (so a large demo set is truncated to its last 100k rows, as in the reference) and 1,000 uniformly
+random first env steps. DMfD and AWAC keep the paper's (gamma 0.9, batch 256, lr 3e-4, every step).
+
 Baselines (``BASELINES``, reference_setup.md §9; ``ALGOS`` = both tables) add these knobs:
 
 | preset   | on top of     | what changes                                                                   |
 |----------|---------------|--------------------------------------------------------------------------------|
 | bc       | -             | ``objective='bc'``: actor only, MSE to demo actions, demo rows only, 512 wide   |
 | sac_bc   | sac_lfd       | actor first trained by BC for ``bc_pretrain_steps`` on the demos (same run)     |
-| sac_drq  | sac (image)   | K = M = 2 shift views averaged in target / critic loss; batch 128, lr 1e-3, tau 0.01 |
-| sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key encoder) |
+| sac_drq  | sac (image)   | K = M = 2 shift views averaged in target / critic loss (DrQ's config.yml = SAC's values) |
+| sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key |
+|          |               | encoder); lr 3e-4 (1e-4 on the cloth tasks)                                    |
 
 Preset values fill fields left ``None`` or at their ``AgentConfig`` default (a baseline's width,
 batch or learning rate differ from the defaults; setting a field to its default value explicitly
@@ -121,6 +127,13 @@ class AgentConfig:
     """DrQ M: random-shift views of s averaged in the critic loss; the first view feeds the actor (0 = as sampled)."""
     aug_pad: int = 2
     """Pad of the in-update random shift (per sample) of sac_drq / sac_curl; the buffer's crop is then off."""
+    actor_encoder: str = "own"
+    """Image actor's encoder: 'own' (DMfD: trained by the actor loss; CURL adds its InfoNCE term) or
+    'critic' (DrQ / SAC-AE: the first critic's encoder, trained by the critic loss only, detached in the
+    actor loss; the pixels then learn from the Bellman error, the stronger signal)."""
+    actor_update_every: int = 1
+    """Update the actor, the temperature, CURL's parts and the target critics on every k-th gradient step
+    only (the critics every step): the SAC/CURL/DrQ references use 2, DMfD/AWAC 1."""
     curl_weight: float = 0.0
     """Weight of CURL's InfoNCE loss added to the actor loss (0 = off; sac_curl 1); needs encoder 'code'."""
     encoder_tau: float = 0.05
@@ -134,45 +147,62 @@ class Preset:
     rsi: bool  # RSI on: rsi_prob 0.2 (state) / 0.3 (image)
     demo_only: bool = False  # sample gradient batches from the (protected) demo rows only (bc)
     image_only: bool = False  # the method is defined on images (sac_drq, sac_curl)
+    # trainer-level values (TrainConfig fields left None): buffer_capacity, random_steps
+    train: dict = dataclasses.field(default_factory=dict)
+    # agent values for some environments, by name prefix (the references tuned lr per task)
+    per_env: dict = dataclasses.field(default_factory=dict)
 
+
+# The SAC baselines' own settings (reference_setup.md §9, the CURL/SoftAgent SAC the paper ran):
+# learned alpha from 0.1, batch 128, gamma 0.99, critic tau 0.01, actor and targets every 2 steps,
+# lr 1e-3 (5e-4 on the cloth tasks), a 100k buffer and 1,000 uniformly random first env steps.
+_SAC = dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True, bootstrap_at_horizon=True,
+            batch_size=128, gamma=0.99, tau=0.01, actor_lr=1e-3, critic_lr=1e-3, actor_update_every=2)
+_SAC_TRAIN = dict(buffer_capacity=100_000, random_steps=1000)
+_SAC_PER_ENV = {"cloth": dict(actor_lr=5e-4, critic_lr=5e-4)}
 
 PRESETS: dict[str, Preset] = {
     "dmfd": Preset(dict(entropy_weight=0.1, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
                         bootstrap_at_horizon=False), use_demos=True, rsi=True),
     "awac": Preset(dict(entropy_weight=0.0, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
                         bootstrap_at_horizon=False), use_demos=True, rsi=False),
-    "sac": Preset(dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True,
-                       bootstrap_at_horizon=True), use_demos=False, rsi=False),
-    "sac_lfd": Preset(dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True,
-                           bootstrap_at_horizon=True), use_demos=True, rsi=False),
+    "sac": Preset(_SAC, use_demos=False, rsi=False, train=_SAC_TRAIN, per_env=_SAC_PER_ENV),
+    "sac_lfd": Preset(_SAC, use_demos=True, rsi=False, train=_SAC_TRAIN, per_env=_SAC_PER_ENV),
 }
-
-
-_SAC = dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True, bootstrap_at_horizon=True)
 
 # The remaining baselines (§9). Kept apart from PRESETS (the paper's four RL configurations).
 BASELINES: dict[str, Preset] = {
     # the RL knobs are unused by BC; filled so the config resolves like any other
     "bc": Preset(dict(_SAC, objective="bc", hidden_dim=512, batch_size=512), use_demos=True, rsi=False,
                  demo_only=True),
-    "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False),
+    "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False, train=_SAC_TRAIN,
+                     per_env=_SAC_PER_ENV),
     # DrQ's config.yml: batch 128, lr 1e-3, critic tau 0.01; its DrQ-style encoder is 'code'
-    "sac_drq": Preset(dict(_SAC, target_augs=2, q_augs=2, batch_size=128, actor_lr=1e-3, critic_lr=1e-3, tau=0.01,
-                           encoder="code"), use_demos=False, rsi=False, image_only=True),
+    "sac_drq": Preset(dict(_SAC, target_augs=2, q_augs=2, encoder="code", actor_encoder="critic"), use_demos=False,
+                      rsi=False,
+                      image_only=True, train=_SAC_TRAIN),  # (DrQ: actor on the critic's detached encoder)
     # CURL: RAD-style single random-shift view for the RL losses + the contrastive term
-    "sac_curl": Preset(dict(_SAC, target_augs=1, q_augs=1, curl_weight=1.0, encoder="code"), use_demos=False,
-                       rsi=False, image_only=True),
+    # CURL's image lr 3e-4 (1e-4 on Cloth Fold)
+    "sac_curl": Preset(dict(_SAC, target_augs=1, q_augs=1, curl_weight=1.0, encoder="code", actor_lr=3e-4,
+                            critic_lr=3e-4), use_demos=False, rsi=False, image_only=True, train=_SAC_TRAIN,
+                       per_env={"cloth": dict(actor_lr=1e-4, critic_lr=1e-4)}),
 }
 
 ALGOS: dict[str, Preset] = {**PRESETS, **BASELINES}
 
 
-def resolve_agent_config(config: AgentConfig, algo: str) -> AgentConfig:
-    """Fill the fields left ``None`` (or at their default, see the module docstring) from ``algo``."""
+def resolve_agent_config(config: AgentConfig, algo: str, env: str = "") -> AgentConfig:
+    """Fill the fields left ``None`` (or at their default, see the module docstring) from ``algo``
+    (and its per-environment values for ``env``)."""
     if algo not in ALGOS:
         raise ValueError(f"unknown ALGO {algo!r}; valid: {', '.join(ALGOS)}")
+    preset = ALGOS[algo]
+    values = dict(preset.agent)
+    for prefix, extra in preset.per_env.items():
+        if env.startswith(prefix):
+            values.update(extra)
     defaults = AgentConfig()
-    fill = {k: v for k, v in ALGOS[algo].agent.items()
+    fill = {k: v for k, v in values.items()
             if getattr(config, k) is None or getattr(config, k) == getattr(defaults, k)}
     return dataclasses.replace(config, **fill)
 
@@ -196,7 +226,7 @@ def check_agent_config(c: AgentConfig) -> None:
         raise ValueError(f"gamma must be in (0, 1], got {c.gamma}")
     if not 0.0 < c.tau <= 1.0:
         raise ValueError(f"tau must be in (0, 1], got {c.tau}")
-    for name in ("hidden_dim", "batch_size", "feature_dim"):
+    for name in ("hidden_dim", "batch_size", "feature_dim", "actor_update_every"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
     if c.awac_beta <= 0:
@@ -208,6 +238,10 @@ def check_agent_config(c: AgentConfig) -> None:
     for name in ("bc_pretrain_steps", "target_augs", "q_augs", "aug_pad"):
         if getattr(c, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
+    if c.actor_encoder not in ("own", "critic"):
+        raise ValueError(f"actor_encoder must be 'own' or 'critic', got {c.actor_encoder!r}")
+    if c.actor_encoder == "critic" and (c.critic_inputs == "state" or c.curl_weight > 0):
+        raise ValueError("actor_encoder 'critic' needs an image critic (critic_inputs with image) and no CURL")
     if c.curl_weight < 0:
         raise ValueError(f"curl_weight must be >= 0, got {c.curl_weight}")
     if c.curl_weight > 0 and c.encoder != "code":
@@ -273,11 +307,21 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
     def actor_encoder_params(actor_params):
         return {"params": actor_params["params"]["ImageEncoder_0"]}
 
+    share = use_image and c.actor_encoder == "critic"
+
+    def with_critic_encoder(actor_params, critic_params):
+        """The actor's encoder replaced by the first critic's (stacked [2, ...] by the critic vmap), detached."""
+        enc = critic_params["params"]["VmapCritic_0"]["ImageEncoder_0"]
+        enc = jax.tree.map(lambda x: jax.lax.stop_gradient(x[0]), enc)
+        return {**actor_params, "params": {**actor_params["params"], "ImageEncoder_0": enc}}
+
     def init(key, obs: Observation) -> AgentState:
         ka, kc, kw = jax.random.split(key, 3)
         b = obs.state.shape[0]
         actor_params = actor.init(ka, obs)
         critic_params = critic.init(kc, obs, jnp.zeros((b, action_dim), jnp.float32))
+        if share:
+            actor_params = with_critic_encoder(actor_params, critic_params)
         log_alpha = jnp.asarray(jnp.log(c.entropy_alpha), jnp.float32)
         aux = jnp.zeros((), jnp.float32)
         if use_curl:  # CURL initialises W ~ U[0, 1) (torch.rand) and the key encoder as a copy
@@ -333,6 +377,7 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
 
         # ACTOR: critics frozen (no gradient to critic_params); one a~ serves both terms as in the reference
         obs_pi = obs_views[0]
+        actor_in = with_critic_encoder(state.actor_params, critic_params) if share else state.actor_params
         q_old = jnp.min(critic.apply(critic_params, obs_pi, batch.action), axis=0)
         z_pos = None
         if use_curl:  # positive: another view of the same s through the momentum key encoder
@@ -360,10 +405,11 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
             return loss, aux
 
         w0 = state.aux["w"] if use_curl else jnp.zeros(())
-        (l_pi, aux), (g_a, g_w) = jax.value_and_grad(actor_loss_fn, argnums=(0, 1), has_aux=True)(
-            state.actor_params, w0)
-        upd, actor_opt_state = actor_tx.update(g_a, state.actor_opt_state, state.actor_params)
-        actor_params = optax.apply_updates(state.actor_params, upd)
+        (l_pi, aux), (g_a, g_w) = jax.value_and_grad(actor_loss_fn, argnums=(0, 1), has_aux=True)(actor_in, w0)
+        upd, actor_opt_state = actor_tx.update(g_a, state.actor_opt_state, actor_in)
+        actor_params = optax.apply_updates(actor_in, upd)
+        if share:  # the critic owns the encoder (undo weight decay's move of the copy)
+            actor_params = with_critic_encoder(actor_params, critic_params)
         agent_aux = state.aux
         if use_curl:
             upd, w_opt_state = curl_tx.update(g_w, state.aux["w_opt_state"], w0)
@@ -380,6 +426,17 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
 
         # TARGETS
         target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, c.tau)
+
+        if c.actor_update_every > 1:  # SAC/CURL/DrQ: the slow parts move on every k-th step only
+            do = (state.steps % c.actor_update_every) == 0
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(do, a, b), new, old)  # noqa: E731
+            actor_params, actor_opt_state = keep((actor_params, actor_opt_state),
+                                                 (state.actor_params, state.actor_opt_state))
+            log_alpha, alpha_opt_state = keep((log_alpha, alpha_opt_state), (state.log_alpha, state.alpha_opt_state))
+            agent_aux = keep(agent_aux, state.aux)
+            target_critic_params = keep(target_critic_params, state.target_critic_params)
+            if share:  # the acting encoder is always the current critic's
+                actor_params = with_critic_encoder(actor_params, critic_params)
 
         new = AgentState(actor_params=actor_params, critic_params=critic_params,
                          target_critic_params=target_critic_params, actor_opt_state=actor_opt_state,
