@@ -5,7 +5,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 ARGS   ?=
 
-.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render bench-scaling
+.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render bench-scaling sweep \
+	ablations table
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -68,3 +69,23 @@ bench-render: $(STAMP)
 # CPU check of the mechanics only: make bench-scaling ARGS="--host-devices 4"
 bench-scaling: $(STAMP)
 	$(BIN)/python experiments/bench_scaling.py $(ARGS)
+
+# Seed sweeps over methods (algorithms or ablation names), seeds vmapped per method; results.json,
+# learning_curves.png, table.md/.csv in the output folder: make sweep ENV=straighten_rope METHODS="dmfd awac sac" SEEDS=5
+METHODS ?= dmfd awac sac
+SWEEP_OUT ?= runs/sweep_$(ENV)_$(OBS)
+sweep: $(STAMP)
+	$(BIN)/python experiments/sweep.py --env $(ENV) --obs-mode $(OBS) --methods $(METHODS) --num-seeds $(SEEDS) \
+		--out $(SWEEP_OUT) $(STEPS_ARG) $(ARGS)
+
+# The paper's ablations (Fig. 4) on Straighten Rope, 3 seeds each.
+ablations: $(STAMP)
+	$(BIN)/python experiments/sweep.py --env straighten_rope --obs-mode state --methods entropy rsi_state \
+		--num-seeds 3 --out runs/ablations_state $(STEPS_ARG) $(ARGS)
+	$(BIN)/python experiments/sweep.py --env straighten_rope --obs-mode image \
+		--methods rsi_image random_crop dataset_size critic_inputs --num-seeds 3 --out runs/ablations_image \
+		$(STEPS_ARG) $(ARGS)
+
+# Table I (ours beside the paper's) from every results.json under runs/.
+table: $(STAMP)
+	$(BIN)/python experiments/make_table.py runs --paper --out runs/table1

@@ -277,3 +277,14 @@ def test_demo_copies():
         small_config(demo_copies=0)
     with pytest.raises(ValueError, match="demo_copies"):
         repeat_demos(one, 0)
+
+
+def test_two_demo_counts_in_one_process():
+    """Another demo count is another RSI-bank shape: a second run must get its own compiled program
+    (it used to share the memoised chunk, which then retraced and tripped the guard)."""
+    for n in (4, 8):
+        c = small_config(demo_episodes=n, num_seeds=1, total_env_steps=8, chunk_env_steps=8, checkpoint_every=0,
+                         agent=AgentConfig(hidden_dim=16, batch_size=8))
+        env, params, demos = probe_setup(c)
+        res = train(c, env, params, demos)
+        assert res.chunks_done == 1

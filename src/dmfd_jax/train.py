@@ -135,6 +135,10 @@ RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoin
 _NEUTRAL = dict(total_env_steps=1, eval_every=0, eval_episodes=1, checkpoint_every=0, keep_checkpoints=1,
                 run_dir="", resume=False, progress=False, tensorboard=False, demos_path=None, demo_episodes=0)
 assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
+# The compiled programs' memo ignores the resumable fields except the demo ones: the number of demo
+# episodes sets the shape of the RSI bank in ``params``, so another count is another program (sharing
+# the memo entry would retrace the chunk and trip its guard).
+_MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes", "demos_path")}
 
 
 # The 'cpu' budget: what finishes within 15 minutes on a 2-core machine. Measured: `make train
@@ -470,11 +474,12 @@ def jitted_train(config: TrainConfig, env, eval_env=None):
     to other devices are jit's "incompatible devices" error, so :func:`train` places everything once
     up front (:func:`dmfd_jax.parallel.put_seeds`, :func:`~dmfd_jax.parallel.put_replicated`).
 
-    Memoised on (config without its resumable fields, env[, eval_env], device count): a resumed or
+    Memoised on (config without its resumable fields but the demo ones, env[, eval_env], device count): a resumed or
     repeated run in the same process reuses the compiled programs. ``train_chunk`` carries a retrace
     guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it would recompile
     the whole chunk)."""
-    key = dataclasses.replace(config, **_NEUTRAL, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
+    key = dataclasses.replace(config, **_MEMO_NEUTRAL,
+                              num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
     init_v, chunk_v = _jitted_init_chunk(key, env)
     return init_v, chunk_v, _jitted_eval(key, env, eval_env)
 

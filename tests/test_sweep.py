@@ -1,0 +1,386 @@
+"""Experiment machinery: the Table I generator against statistics computed here by hand, the paper's
+numbers against the paper's TeX, every ablation resolving to its knob and building, every ablation
+and two algorithms running a few env steps through the sweep CLI on the probe (the knobs checked in
+what the trainer reports), the notebook executed top to bottom with its parameters shrunk through
+DMFD_SWEEP_PARAMS, and same seed -> same result across two processes (the CLI and the notebook).
+
+Compile time dominates on a CPU, so the subprocesses share a persistent compilation cache (the notebook
+re-uses the CLI's programs) and compile with fewer optimisations (JAX_DISABLE_MOST_OPTIMIZATIONS for
+the state runs; XLA's backend level 1 for the image run, where level 0 makes the convolutions slow)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dmfd_jax import ablations, table
+from dmfd_jax.agents.dmfd import ALGOS
+from dmfd_jax.sweep import SweepConfig, method_config, methods, parse_overrides, plan
+from dmfd_jax.train import make_env, make_train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIXTURE = os.path.join(ROOT, "tests", "fixtures", "sweep_records.json")
+PAPER_TEX = os.path.join(ROOT, "..", "shared", "paper", "dmfd_paper.tex")
+
+
+# ------------------------------------------------------------------------------------------------
+# Table I from evaluation records
+def hand_stats(values) -> tuple[float, float, float, float, float]:
+    """mean, population std, and the 25/50/75th percentiles by linear interpolation between the
+    sorted values (numpy's default definition), in plain Python."""
+    v = sorted(float(x) for x in values)
+    n = len(v)
+    mean = sum(v) / n
+    std = math.sqrt(sum((x - mean) ** 2 for x in v) / n)
+
+    def pct(q):
+        pos = (n - 1) * q / 100.0
+        lo = int(math.floor(pos))
+        hi = min(lo + 1, n - 1)
+        return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+    return mean, std, pct(25), pct(50), pct(75)
+
+
+def fixture_records() -> list[dict]:
+    with open(FIXTURE) as f:
+        return json.load(f)
+
+
+def test_table_statistics_match_hand_computation():
+    recs = fixture_records()
+    rows = table.table_rows(recs)
+    # order: Table I's settings first (rope image, rope state, ..., unpinned image), Table I's columns
+    # within a setting, then the settings / methods the paper does not have
+    got = [(r.env, r.obs_mode, r.method) for r in rows]
+    assert got == [("straighten_rope", "image", "bc"), ("straighten_rope", "state", "awac"),
+                   ("straighten_rope", "state", "bc"), ("straighten_rope", "state", "dmfd"),
+                   ("cloth_fold_diag", "image", "dmfd"), ("probe", "state", "entropy_off")]
+    for r in rows:
+        names = ("cloth_fold_diag", "cloth_fold_diag_unpinned") if r.env == "cloth_fold_diag" else (r.env,)
+        group = [rec for rec in recs
+                 if rec["env"] in names and (rec["obs_mode"], rec["method"]) == (r.obs_mode, r.method)]
+        mine = [x for rec in group for x in rec["phat"]]
+        assert (r.seeds, r.n) == (len(group), len(mine))
+        np.testing.assert_allclose([r.ours[k] for k in table.PAPER_STATS], hand_stats(mine), rtol=0, atol=1e-12)
+    # the paper's numbers beside ours, where Table I has them
+    by = {(r.env, r.obs_mode, r.method): r for r in rows}
+    assert by["straighten_rope", "state", "dmfd"].paper == dict(mean=0.902, std=0.123, q25=0.878, median=0.935,
+                                                                q75=0.970)
+    assert by["straighten_rope", "state", "bc"].label == "BC-state" and by["straighten_rope", "image", "bc"].label == \
+        "BC-image"
+    assert by["cloth_fold_diag", "image", "dmfd"].paper["median"] == 0.951  # alias -> Unpinned
+    assert by["probe", "state", "entropy_off"].paper is None
+
+
+def test_table_markdown_and_csv():
+    rows = table.table_rows(fixture_records())
+    md = table.to_markdown(rows)
+    lines = md.strip().splitlines()
+    assert len(lines) == 2 + len(rows) and all(line.count("|") == 13 for line in lines)
+    dmfd = next(r for r in rows if (r.env, r.obs_mode, r.method) == ("straighten_rope", "state", "dmfd"))
+    line = next(line for line in lines if "Straighten Rope, state | DMfD" in line)
+    assert f"{dmfd.ours['mean']:.3f} ± {dmfd.ours['std']:.3f}" in line and "0.902 ± 0.123" in line
+    assert "| 5 × 20 |" in line
+    assert "| 26 |" in next(line for line in lines if "entropy_off" in line)  # 7 + 7 + 12 episodes
+    parsed = list(csv.DictReader(io.StringIO(table.to_csv(rows))))
+    assert [p["method"] for p in parsed] == [r.method for r in rows]
+    for p, r in zip(parsed, rows, strict=True):
+        for k in table.PAPER_STATS:
+            assert float(p[k]) == r.ours[k]  # full precision in the CSV
+            assert (p[f"paper_{k}"] == "") == (r.paper is None)
+
+
+def test_full_table_with_paper_entries():
+    rows = table.table_rows(fixture_records(), include_paper_only=True)
+    paper_rows = [r for r in rows if r.paper is not None]
+    assert len(paper_rows) == sum(len(v) for v in table.PAPER_TABLE_I.values()) == 40
+    expert = next(r for r in rows if (r.env, r.obs_mode, r.method) == ("cloth_fold", "state", "expert"))
+    assert expert.ours is None and expert.paper["mean"] == 0.706 and expert.label == "Expert (state)"
+    assert "Cloth Fold Diagonal Pinned, image | DMfD |  |  |  |" in table.to_markdown(rows)
+
+
+def test_table_cli_and_bad_records(tmp_path, capsys):
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    try:
+        import make_table
+    finally:
+        sys.path.pop(0)
+    md = make_table.main([FIXTURE, "--out", str(tmp_path / "t1")])
+    assert (tmp_path / "t1.md").read_text() == md and (tmp_path / "t1.csv").exists()
+    with pytest.raises(SystemExit) as e:
+        make_table.main([str(tmp_path / "missing.json")])
+    assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+    with pytest.raises(ValueError, match="without phat"):
+        table.table_rows([{"env": "probe", "obs_mode": "state", "method": "dmfd"}])
+    rec = {"env": "probe", "obs_mode": "state", "method": "dmfd", "phat": [0.1]}
+    with pytest.raises(ValueError, match="different lengths"):
+        table.table_rows([{**rec, "env_steps": 100}, {**rec, "env_steps": 200}])
+    with pytest.raises(ValueError, match="non-finite"):
+        table.table_rows([{"env": "probe", "obs_mode": "state", "method": "dmfd", "phat": [0.1, float("nan")]}])
+
+
+@pytest.mark.skipif(not os.path.exists(PAPER_TEX), reason="the paper's TeX is not next to the repository")
+def test_paper_numbers_match_the_paper_tex():
+    """Our transcription of Table I against the numbers in the paper's source, cell by cell."""
+    tex = open(PAPER_TEX).read()
+    body = tex[tex.index(r"\begin{table*}"):tex.index(r"\end{table*}")]
+    num = r"-?\d+\.\d+"
+    blocks, cur = [], None
+    for line in body.splitlines():
+        if r"\multicolumn{6}{c}{\textbf{" in line:
+            cur = {"names": re.findall(r"\\textbf\{([A-Za-z ]+)\}", line), "rows": []}
+            blocks.append(cur)
+        elif cur is not None and r"\mu \pm" in line:
+            pairs = re.findall("(" + num + r")\\\\ \$\\pm\$(" + num + ")", line)
+            cur["rows"].append([float(a) for pair in pairs for a in pair])
+        elif cur is not None and "&" in line and any(k in line for k in ("25^{th}", r"\textbf{median}", "75^{th}")):
+            cur["rows"].append([float(x) for x in re.findall(num, line)])
+    names = {"Straighten Rope": "straighten_rope", "Cloth Fold": "cloth_fold",
+             "Cloth Fold Diagonal Pinned": "cloth_fold_diag_pinned", "Cloth Fold Diagonal Unpinned": "cloth_fold_diag"}
+    # Table I's columns: the image methods, the expert (of both halves), the state methods
+    cols = list(table.PAPER_COLUMNS["image"]) + list(table.PAPER_COLUMNS["state"][1:])
+    checked = 0
+    for b in blocks:
+        envs = [names[n.rsplit(" ", 1)[0]] for n in b["names"]]  # "Straighten Rope Image" -> straighten_rope
+        mu_sd, q25, med, q75 = b["rows"]
+        assert len(mu_sd) == 2 * len(q25) and len(q25) in (7, 12)
+        for i, method in enumerate(cols[: len(q25)]):
+            settings = [(envs[0], "image")] if i < 7 else [(envs[1], "state")]
+            if method == "expert" and len(envs) == 2:
+                settings.append((envs[1], "state"))
+            for setting in settings:
+                assert table.PAPER_TABLE_I[setting][method] == (mu_sd[2 * i], mu_sd[2 * i + 1], q25[i], med[i],
+                                                                q75[i]), (setting, method)
+                checked += 1
+    assert checked == sum(len(v) for v in table.PAPER_TABLE_I.values()) == 40
+
+
+# ------------------------------------------------------------------------------------------------
+# Ablations: names, knobs, builds
+def _knob(c, field):
+    return getattr(c.agent, field[6:]) if field.startswith("agent.") else getattr(c, field)
+
+
+EXPECTED_KNOBS = {  # at demo_scale 1 (state value, image value)
+    "entropy_on": {"agent.entropy_weight": 0.1}, "entropy_off": {"agent.entropy_weight": 0.0},
+    "rsi_0": {"rsi_prob": 0.0}, "rsi_p": {"rsi_prob": (0.2, 0.3)}, "rsi_100": {"rsi_prob": 1.0},
+    "crop_on": {"crop_pad": 2}, "crop_off": {"crop_pad": 0},
+    "demos_1000": {"demo_episodes": 1000, "demo_copies": 1}, "demos_4000": {"demo_episodes": 4000},
+    "demos_8000": {"demo_episodes": 8000}, "demos_100x80": {"demo_episodes": 100, "demo_copies": 80},
+    "critic_image": {"agent.critic_inputs": "image"}, "critic_state": {"agent.critic_inputs": "state"},
+    "critic_image_state": {"agent.critic_inputs": "image+state"},
+}
+
+
+def test_ablations_cover_fig4():
+    assert set(EXPECTED_KNOBS) == set(ablations.ABLATIONS)
+    assert [p.figure for p in ablations.PANELS.values()] == [f"Fig. 4{c}" for c in "abcdef"]
+    assert not set(ablations.ABLATIONS) & set(ALGOS) and not set(ablations.PANELS) & set(ALGOS)
+    s = SweepConfig(methods=("dmfd", "rsi_state", "rsi_0", "critic_inputs"), obs_mode="image")
+    assert methods(s) == ["dmfd", "rsi_0", "rsi_p", "rsi_100", "critic_image", "critic_state", "critic_image_state"]
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "image"])
+def test_every_ablation_resolves_to_its_knob_and_builds(obs_mode):
+    env, params = make_env("probe", 4, obs_mode)
+    for name, knobs in EXPECTED_KNOBS.items():
+        s = SweepConfig(env="probe", obs_mode=obs_mode, methods=(name,), budget="cpu", num_seeds=3)
+        if ablations.ABLATIONS[name].image_only and obs_mode == "state":
+            with pytest.raises(ValueError, match="needs obs_mode 'image'"):
+                method_config(s, name)
+            continue
+        c = method_config(s, name)
+        assert c.algo == "dmfd" and c.num_seeds == 3 and c.use_demos
+        for field, want in knobs.items():
+            want = want[obs_mode == "image"] if isinstance(want, tuple) else want
+            assert _knob(c, field) == want, (name, field)
+        # the knobs of other panels stay at DMfD's values
+        assert c.agent.awac_beta == 2.0 and c.agent.gamma == 0.9
+        if "rsi_prob" not in knobs:
+            assert c.rsi_prob == (0.3 if obs_mode == "image" else 0.2)
+        if "agent.entropy_weight" not in knobs:
+            assert c.agent.entropy_weight == 0.1
+        make_train(dataclasses.replace(c, num_envs=4), env, params, None, check=False)  # builds agent + buffer
+    c = method_config(SweepConfig(env="probe", methods=("demos_100x80",), budget="cpu", demo_scale=0.05),
+                      "demos_100x80")
+    assert (c.demo_episodes, c.demo_copies) == (5, 80)  # scaled episodes, same copies
+
+
+def test_bad_sweep_settings_are_one_line_errors():
+    def err(**kw):
+        with pytest.raises(ValueError) as e:
+            plan(SweepConfig(**{"env": "probe", "budget": "cpu", **kw}))
+        assert "\n" not in str(e.value)
+        return str(e.value)
+
+    msg = err(methods=("dmfd", "dmfdd"))
+    assert "'dmfdd'" in msg and "sac_curl" in msg and "entropy_off" in msg and "critic_inputs" in msg
+    assert "needs obs_mode 'image'" in err(methods=("crop_off",))
+    assert "image method" in err(methods=("sac_drq",))
+    assert "final_eval_episodes" in err(final_eval_episodes=0)
+    assert "demo_scale" in err(demo_scale=0.0)
+    assert "no methods" in err(methods=())
+    assert "unknown environment 'rope'" in err(env="rope") and "straighten_rope" in err(env="rope")
+    with pytest.raises(ValueError, match="unknown override 'num_env'.*num_envs"):
+        parse_overrides(["num_env=3"])
+    with pytest.raises(ValueError, match="set by the sweep"):
+        parse_overrides(["seed=3"])
+    with pytest.raises(ValueError, match="not FIELD=VALUE"):
+        parse_overrides(["num_envs"])
+    assert parse_overrides(["num_envs=8", "agent.hidden_dim=64", "rsi_prob=none", "protect_demos=true"]) == (
+        ("num_envs", 8), ("agent.hidden_dim", 64), ("rsi_prob", None), ("protect_demos", True))
+
+
+# ------------------------------------------------------------------------------------------------
+# Runs: the CLI and the notebook on the probe
+TINY = ["--num-seeds", "2", "--total-env-steps", "8", "--eval-every", "4", "--eval-episodes", "3",
+        "--final-eval-episodes", "3", "--horizon", "2", "--seed", "3"]
+TINY_SET = ["num_envs=2", "chunk_env_steps=4", "demo_episodes=8", "buffer_capacity=500", "agent.hidden_dim=16",
+            "agent.batch_size=8"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("jax_cache"))
+
+
+def sub_env(cache: str, image: bool = False) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_DISABLE_MOST_OPTIMIZATIONS")}
+    env.update(JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    if image:
+        env["XLA_FLAGS"] = "--xla_backend_optimization_level=1"
+    else:
+        env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    return env
+
+
+def run_cli(out, cache, args, image=False) -> dict:
+    cmd = [sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), *args, "--out", str(out)]
+    p = subprocess.run(cmd, cwd=ROOT, env=sub_env(cache, image), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    for f in ("results.json", "learning_curves.png", "table.md", "table.csv"):
+        assert os.path.getsize(os.path.join(out, f)) > 0, f
+    with open(os.path.join(out, "results.json")) as f:
+        res = json.load(f)
+    assert res["format"] == "dmfd_jax.sweep/1" and res["device"]["backend"] == "cpu"
+    assert "experiments/sweep.py" in res["command"] and "--methods" in res["command"]
+    return res
+
+
+def check_shapes(res: dict, seeds: int, episodes: int = 3, steps=(4, 8)) -> None:
+    for name, m in res["methods"].items():
+        assert [p["env_steps"] for p in m["curve"]] == list(steps), name
+        for phat in [p["phat"] for p in m["curve"]] + [m["final"]["phat"]]:
+            a = np.asarray(phat)
+            assert a.shape == (seeds, episodes) and np.all(np.isfinite(a)), name
+
+
+@pytest.fixture(scope="module")
+def state_sweep(tmp_path_factory, cache_dir):
+    """dmfd, awac and the entropy panel, with gradient updates (the notebook re-runs dmfd and awac)."""
+    out = tmp_path_factory.mktemp("sweep_state")
+    res = run_cli(out, cache_dir, ["--env", "probe", "--methods", "dmfd", "awac", "entropy", *TINY,
+                                   "--set", *TINY_SET, "updates_per_step=0.5"])
+    return out, res
+
+
+def test_cli_state_sweep_algorithms_and_entropy(state_sweep):
+    out, res = state_sweep
+    m = res["methods"]
+    assert list(m) == ["dmfd", "awac", "entropy_on", "entropy_off"]
+    check_shapes(res, seeds=2)
+    assert m["entropy_on"]["same_run_as"] == "dmfd" and m["entropy_on"]["final"] == m["dmfd"]["final"]
+    assert m["entropy_off"]["config"]["agent"]["entropy_weight"] == 0.0 and m["awac"]["config"]["rsi_prob"] == 0.0
+    # w_E reached the actor loss (the runs are otherwise identical: same keys, same demos)
+    assert m["entropy_off"]["train_metrics"]["actor_loss"] != m["dmfd"]["train_metrics"]["actor_loss"]
+    # the table has one line per method, the pooled stats of the final evaluation
+    md = open(os.path.join(out, "table.md")).read()
+    assert len(md.strip().splitlines()) == 2 + 4
+    s = m["awac"]["stats"]
+    awac = next(line for line in md.splitlines() if "| AWAC |" in line)
+    assert f"{s['mean']:.3f} ± {s['std']:.3f}" in awac and "| AWAC | 8 | 2 × 3 |" in awac
+    np.testing.assert_allclose(hand_stats(np.ravel(m["awac"]["final"]["phat"])),
+                               [s[k] for k in table.PAPER_STATS], atol=1e-12)
+
+
+def test_cli_rsi_and_dataset_ablations_reach_the_trainer(tmp_path, cache_dir):
+    """No gradient updates here (the knobs act on resets and on the buffer; a cheaper program)."""
+    res = run_cli(tmp_path, cache_dir, ["--env", "probe", "--methods", "dmfd", "rsi_state", "dataset_size", *TINY,
+                                        "--demo-scale", "0.001", "--set", *TINY_SET, "updates_per_step=0"])
+    m = res["methods"]
+    assert list(m) == ["dmfd", "rsi_0", "rsi_p", "rsi_100", "demos_1000", "demos_4000", "demos_8000", "demos_100x80"]
+    check_shapes(res, seeds=2)
+    assert m["rsi_p"]["same_run_as"] == "dmfd" and m["demos_8000"]["same_run_as"] == "dmfd"
+    assert m["rsi_0"]["train_metrics"]["rsi_fraction"] == 0.0
+    assert m["rsi_100"]["train_metrics"]["rsi_fraction"] == 1.0  # every finished episode restarted by RSI
+    # buffer rows = demo episodes x horizon x copies + the env steps taken (demo_scale 0.001: 1000 -> 1, ...)
+    for name, (episodes, copies) in {"dmfd": (8, 1), "demos_1000": (1, 1), "demos_4000": (4, 1),
+                                     "demos_100x80": (1, 80)}.items():
+        assert m[name]["train_metrics"]["buffer_size"] == episodes * 2 * copies + 8, name
+
+
+def test_cli_image_ablations_reach_the_trainer(tmp_path, cache_dir):
+    """Random crop and critic inputs on image observations (one seed, the cheaper 'code' encoder)."""
+    res = run_cli(tmp_path, cache_dir, ["--env", "probe", "--obs-mode", "image", "--methods", "dmfd", "random_crop",
+                                        "critic_inputs", *TINY, "--num-seeds", "1", "--set", *TINY_SET,
+                                        "updates_per_step=0.5", "agent.encoder=code"], image=True)
+    m = res["methods"]
+    assert list(m) == ["dmfd", "crop_on", "crop_off", "critic_image", "critic_state", "critic_image_state"]
+    check_shapes(res, seeds=1)
+    assert m["crop_on"]["same_run_as"] == "dmfd" and m["critic_image_state"]["same_run_as"] == "dmfd"
+    assert m["crop_off"]["config"]["crop_pad"] == 0 and m["critic_state"]["config"]["agent"]["critic_inputs"] == "state"
+    for name in ("crop_off", "critic_image", "critic_state"):  # the knob changed what the critic was trained on
+        assert m[name]["train_metrics"]["critic_loss"] != m["dmfd"]["train_metrics"]["critic_loss"], name
+
+
+def test_cli_bad_method_is_one_error_line(capsys):
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    try:
+        import sweep as sweep_cli
+    finally:
+        sys.path.pop(0)
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main(["--env", "probe", "--methods", "dmfd,nope"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and "unknown method 'nope'" in err and "awac" in err
+
+
+def test_notebook_runs_top_to_bottom_and_matches_the_cli(state_sweep, cache_dir, tmp_path, monkeypatch):
+    """The notebook with a tiny probe budget (same settings and seed as the CLI run): it trains, plots,
+    writes a GIF and prints the table, and its p_hat values equal the CLI's bit for bit."""
+    import nbclient  # the dev extra (pyproject.toml)
+    import nbformat
+
+    _, cli = state_sweep
+    out = tmp_path / "nb"
+    params = dict(env="probe", obs_mode="state", methods=["dmfd", "awac"], num_seeds=2, budget="cpu",
+                  total_env_steps=8, eval_every=4, eval_episodes=3, final_eval_episodes=3, demo_scale=1.0,
+                  overrides=[*TINY_SET, "updates_per_step=0.5"], seed=3, horizon=2, out_dir=str(out))
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    for k, v in sub_env(cache_dir).items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("DMFD_SWEEP_PARAMS", json.dumps(params))
+    nb = nbformat.read(os.path.join(ROOT, "experiments", "sweep.ipynb"), as_version=4)
+    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    tables = [o["data"]["text/markdown"] for o in outputs if "text/markdown" in o.get("data", {})]
+    assert len(tables) == 1 and "| probe, state | DMfD | 8 | 2 × 3 |" in tables[0] and "| AWAC |" in tables[0]
+    images = [k for o in outputs for k in o.get("data", {}) if k.startswith("image/")]
+    assert images == ["image/png", "image/gif"]  # the learning curves, the rollout
+    assert (out / "learning_curves.png").stat().st_size > 0 and (out / "rollout_dmfd.gif").stat().st_size > 0
+    nb_res = json.loads((out / "results.json").read_text())
+    for name in ("dmfd", "awac"):
+        assert nb_res["methods"][name]["final"] == cli["methods"][name]["final"], name
+        assert nb_res["methods"][name]["curve"] == cli["methods"][name]["curve"], name
