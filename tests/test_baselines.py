@@ -68,8 +68,8 @@ def test_presets_and_unknown_algo():
     assert list(ALGOS) == ["dmfd", "awac", "sac", "sac_lfd", "bc", "sac_bc", "sac_drq", "sac_curl"]
     assert set(PRESETS) == {"dmfd", "awac", "sac", "sac_lfd"} and set(BASELINES) == set(ALGOS) - set(PRESETS)
     bc = resolve_agent_config(AgentConfig(), "bc")
-    assert (bc.objective, bc.hidden_dim, bc.batch_size, bc.bc_lr, bc.bc_adam_b1, bc.bc_adam_b2) == (
-        "bc", 512, 512, 5e-4, 0.95, 0.9)
+    assert (bc.objective, bc.hidden_dim, bc.batch_size, bc.bc_lr, bc.bc_adam_b1, bc.bc_adam_b2, bc.encoder) == (
+        "bc", 512, 512, 5e-4, 0.95, 0.9, "bc")
     drq = resolve_agent_config(AgentConfig(), "sac_drq")
     assert (drq.target_augs, drq.q_augs, drq.batch_size, drq.actor_lr, drq.critic_lr, drq.tau, drq.learn_alpha) == (
         2, 2, 128, 1e-3, 1e-3, 0.01, True)
@@ -244,6 +244,14 @@ def test_bc_reproduces_expert_and_ignores_online_rows():
     n = demos.action.shape[0]
     assert int(runner.buffer.protected) == n
     np.testing.assert_array_equal(runner.buffer.data.action[:n], demos.action)
+
+
+@pytest.mark.slow
+def test_bc_image_learns_probe():
+    """BC-image (the reference's 3-conv BC CNN) clones the expert from 16 px probe images."""
+    c, fns, params, demos, runner, first, last, m = _train("bc", 1, "image", batch_size=64)
+    assert c.agent.encoder == "bc" and "ImageEncoder_0" in runner.agent.actor_params["params"]
+    assert last > first + 0.3, (first, last)
 
 
 def test_sac_bc_starts_from_bc_actor():

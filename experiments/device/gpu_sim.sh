@@ -39,3 +39,11 @@ for what in "${@:-all}"; do
       | tee -a "$OUT/bench_train.txt"
   fi
 done
+# (sweep) a short DMfD run of the paper's state protocol on the GPU, for experiments/results/:
+#   SWEEP_STEPS=50000 bash experiments/device/gpu_sim.sh sweep
+if [[ " $* " == *" sweep "* ]]; then
+  python3 experiments/sweep.py --env straighten_rope --obs-mode state --methods dmfd --num-seeds 5 \
+    --budget paper --total-env-steps "${SWEEP_STEPS:-50000}" --eval-every "${SWEEP_EVAL:-10000}" \
+    --set demo_episodes="${SWEEP_DEMOS:-1000}" chunk_env_steps=5000 --out "$OUT/sweep_straighten_rope_state" \
+    2>&1 | tail -n 30 | tee "$OUT/sweep.txt"
+fi

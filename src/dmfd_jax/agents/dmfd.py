@@ -29,7 +29,8 @@ Baselines (``BASELINES``, reference_setup.md §9; ``ALGOS`` = both tables) add t
 
 | preset   | on top of     | what changes                                                                   |
 |----------|---------------|--------------------------------------------------------------------------------|
-| bc       | -             | ``objective='bc'``: actor only, MSE to demo actions, demo rows only, 512 wide   |
+| bc       | -             | ``objective='bc'``: actor only, MSE to demo actions, demo rows only, 512 wide;  |
+|          |               | images through the reference's BC CNN (encoder 'bc': 64/128/256, 4x4, stride 2) |
 | sac_bc   | sac_lfd       | actor first trained by BC for ``bc_pretrain_steps`` on the demos (same run)     |
 | sac_drq  | sac (image)   | K = M = 2 shift views averaged in target / critic loss (DrQ's config.yml = SAC's values) |
 | sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key |
@@ -173,7 +174,7 @@ PRESETS: dict[str, Preset] = {
 # The remaining baselines (§9). Kept apart from PRESETS (the paper's four RL configurations).
 BASELINES: dict[str, Preset] = {
     # the RL knobs are unused by BC; filled so the config resolves like any other
-    "bc": Preset(dict(_SAC, objective="bc", hidden_dim=512, batch_size=512), use_demos=True, rsi=False,
+    "bc": Preset(dict(_SAC, objective="bc", hidden_dim=512, batch_size=512, encoder="bc"), use_demos=True, rsi=False,
                  demo_only=True),
     "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False, train=_SAC_TRAIN,
                      per_env=_SAC_PER_ENV),

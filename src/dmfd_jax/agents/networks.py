@@ -11,6 +11,8 @@ reduced state and the action. Encoders (input uint8 [B, H, W, 3], divided by 255
 * ``"code"``: Conv(32, 3x3, stride 2) then 3 x Conv(32, 3x3, stride 1), LeakyReLU, flattened
   (32 -> 15 -> 13 -> 11 -> 9; 2592), Dense(feature_dim = 50) + LayerNorm + tanh (the public
   code's DrQ-style encoder, ~4x cheaper).
+* ``"bc"``: Conv(64, 128, 256; 4x4, stride 2, pad 1) + tanh, flattened (32 -> 16 -> 8 -> 4; 4096): the
+  reference's BC-image CNN (``run_bc.py``).
 
 Actor head: mean = tanh(Dense(A)); state-independent log sigma = lo + (hi - lo) sigmoid(theta),
 (lo, hi) = (-6, 0), theta initialised 0 (sigma_0 = e^-3); a = mean + sigma eps, no tanh on the
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 from ..env import Observation
 
 ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "leaky_relu": nn.leaky_relu}
-ENCODERS = ("paper", "code")
+ENCODERS = ("paper", "code", "bc")
 
 
 class ImageEncoder(nn.Module):
@@ -43,6 +45,10 @@ class ImageEncoder(nn.Module):
     @nn.compact
     def __call__(self, image: jnp.ndarray) -> jnp.ndarray:
         x = image.astype(self.dtype) / 255.0
+        if self.kind == "bc":
+            for ch in (64, 128, 256):
+                x = jnp.tanh(nn.Conv(ch, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), dtype=self.dtype)(x))
+            return x.reshape(x.shape[:-3] + (-1,))
         strides = (2, 1, 1, 1) if self.kind == "code" else (1, 1, 1, 1)
         for s in strides:
             x = nn.leaky_relu(nn.Conv(self.channels, (3, 3), strides=(s, s), padding="VALID", dtype=self.dtype)(x))
