@@ -147,6 +147,12 @@ _MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes",
 # Only fields left at None (and the agent width, see TrainConfig.budget) are filled from it.
 CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8,
                   hidden_dim=256, eval_every=500, chunk_env_steps=500, num_envs=10)
+# The rope simulates ~100x faster than the cloth on a CPU, so its CPU run can be 10x longer. Measured
+# on the 2-core machine, `make train ENV=straighten_rope` (state) takes 2 min 45 s; over two runs its eval
+# p_hat (10 episodes) moved between 0.45 and 0.80 (0.64 and 0.56 at the end) against 0.47 for random
+# actions: some learning, not yet reliable at this budget.
+CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
+                                              chunk_env_steps=2_000)}
 
 
 def resolve_budget(budget: str) -> str:
@@ -163,7 +169,7 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     if budget == "paper":
         return dataclasses.replace(config, budget=budget)
     image = config.obs_mode == "image"
-    b = CPU_BUDGET
+    b = {**CPU_BUDGET, **CPU_BUDGET_PER_ENV.get(config.env, {})}
     fill: dict[str, Any] = {"budget": budget}
     if config.total_env_steps is None:
         fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
