@@ -384,3 +384,26 @@ def test_notebook_runs_top_to_bottom_and_matches_the_cli(state_sweep, cache_dir,
     for name in ("dmfd", "awac"):
         assert nb_res["methods"][name]["final"] == cli["methods"][name]["final"], name
         assert nb_res["methods"][name]["curve"] == cli["methods"][name]["curve"], name
+
+
+def test_cli_sweep_resumes_from_its_checkpoints(tmp_path, cache_dir):
+    """A sweep cut short (here: run to 4 of 8 env steps) and run again with the full length resumes from
+    its checkpoints and curve: the same curve and final evaluation as one uninterrupted run; run a third
+    time it trains nothing and reports the same again."""
+    args = ["--env", "probe", "--methods", "dmfd", "--seed", "5", "--num-seeds", "2", "--budget", "cpu",
+            "--horizon", "2", "--eval-every", "4", "--eval-episodes", "3", "--final-eval-episodes", "3",
+            "--set", *TINY_SET, "updates_per_step=0.5"]
+    whole = run_cli(tmp_path / "whole", cache_dir, [*args, "--total-env-steps", "8"])["methods"]["dmfd"]
+    cut = run_cli(tmp_path / "cut", cache_dir, [*args, "--total-env-steps", "4"])["methods"]["dmfd"]
+    assert [p["env_steps"] for p in cut["curve"]] == [4] and cut["curve"] == whole["curve"][:1]
+    # mark the saved curve point: a resumed run reads it back instead of training those steps again
+    curve_file = tmp_path / "cut" / "dmfd" / "curve.json"
+    saved = json.loads(curve_file.read_text())
+    sentinel = [[9.0, 9.0, 9.0], [9.0, 9.0, 9.0]]
+    saved["curve"][0]["phat"] = sentinel
+    curve_file.write_text(json.dumps(saved))
+    resumed = run_cli(tmp_path / "cut", cache_dir, [*args, "--total-env-steps", "8"])["methods"]["dmfd"]
+    again = run_cli(tmp_path / "cut", cache_dir, [*args, "--total-env-steps", "8"])["methods"]["dmfd"]
+    for r in (resumed, again):
+        assert r["curve"][0]["phat"] == sentinel
+        assert r["curve"][1:] == whole["curve"][1:] and r["final"] == whole["final"]

@@ -171,7 +171,7 @@ def method_config(s: SweepConfig, method: str) -> TrainConfig:
     run_dir = os.path.join(s.out_dir, method) if s.out_dir else os.path.join("runs", "sweep", method)
     base = TrainConfig(env=s.env, obs_mode=s.obs_mode, algo=method if method in ALGOS else "dmfd", budget=s.budget,
                        total_env_steps=s.total_env_steps, num_seeds=s.num_seeds, seed=s.seed, horizon=s.horizon,
-                       run_dir=run_dir, resume=False, progress=s.progress, tensorboard=False,
+                       run_dir=run_dir, resume=bool(s.out_dir), progress=s.progress, tensorboard=False,
                        agent=AgentConfig(**agent_kw), **train_kw)
     if method in ABLATIONS:
         base = apply_ablation(base, method, s.demo_scale)
@@ -211,22 +211,43 @@ def device_info() -> dict:
 class _EvalRecorder:
     """Takes the place of train()'s checkpointer: train() hands its checkpointer the runner state
     at every ``checkpoint_every`` crossing and after the last chunk (``save(steps, runner, config,
-    policy=...)``), and that is where the sweep evaluates each seed per episode. Nothing is saved;
-    ``latest_step`` says there is nothing to resume from."""
+    policy=...)``), and that is where the sweep evaluates each seed per episode.
 
-    def __init__(self, curve_eval, final_eval, total_steps: int):
+    With ``inner`` (a :class:`dmfd_jax.checkpoint.Checkpointer`, when the sweep has an output folder)
+    every save is also a real checkpoint and the curve so far is written to ``curve_path``, so a sweep
+    cut off (a 10-minute GPU command, say) resumes where it stopped when run again with the same
+    settings; without it nothing is saved and ``latest_step`` says there is nothing to resume from."""
+
+    def __init__(self, curve_eval, final_eval, total_steps: int, inner=None, curve_path: str | None = None):
         self.curve_eval, self.final_eval, self.total_steps = curve_eval, final_eval, total_steps
+        self.inner, self.curve_path = inner, curve_path
         self.curve: list[dict] = []
         self.final: dict | None = None
+        latest = self.latest_step()
+        if latest is not None and curve_path and os.path.exists(curve_path):
+            with open(curve_path) as f:
+                saved = json.load(f)
+            self.curve = [p for p in saved.get("curve", []) if p["env_steps"] <= latest]
+            if saved.get("final") and saved["final"]["env_steps"] == min(latest, total_steps) == total_steps:
+                self.final = saved["final"]
+
+    def __getattr__(self, name):  # restore, read_config, directory, ...: the real checkpointer's
+        inner = self.__dict__.get("inner")
+        if inner is None:
+            raise AttributeError(name)
+        return getattr(inner, name)
 
     def latest_step(self):
-        return None
+        return None if self.inner is None else self.inner.latest_step()
 
     def save(self, step, state, config, policy=None) -> None:
         step = int(step)
         self.curve.append({"env_steps": step, "phat": self.curve_eval(state, step)})
         if step >= self.total_steps:
             self.final = {"env_steps": step, "phat": self.final_eval(state)}
+        if self.inner is not None:
+            self.inner.save(step, state, config, policy=policy)
+            _write(self.curve_path, {"curve": self.curve, "final": self.final})
 
 
 def _phat_lists(ev) -> list[list[float]]:
@@ -309,12 +330,18 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
         _, _, final_v = train_lib.jitted_train(c, env, final_env)
         mesh = train_lib.train_mesh(c)
         placed = put_replicated(params, mesh)
+        ckpt = None
+        if s.out_dir:  # real checkpoints: a sweep run again with the same settings resumes (train() checks)
+            from .checkpoint import Checkpointer
+
+            ckpt = Checkpointer(os.path.join(c.run_dir, "checkpoints"), max_to_keep=c.keep_checkpoints)
         recorder = _EvalRecorder(
             curve_eval=lambda r, step, c=c, f=curve_v, p=placed, m=mesh: _phat_lists(
                 f(r, put_seeds(curve_keys(c.seed, step, c.num_seeds), m), p)),
             final_eval=lambda r, c=c, f=final_v, p=placed, m=mesh: _phat_lists(
                 f(r, put_seeds(final_keys(c.seed, c.num_seeds), m), p)),
-            total_steps=num_chunks(c) * c.chunk_env_steps)
+            total_steps=num_chunks(c) * c.chunk_env_steps, inner=ckpt,
+            curve_path=os.path.join(c.run_dir, "curve.json") if ckpt is not None else None)
         log(f"[sweep] {name}: {c.algo}, {c.num_seeds} seeds x {recorder.total_steps} env steps on {c.env} "
             f"({c.obs_mode})")
         logger = None
@@ -324,9 +351,13 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
             logger = Logger(c.run_dir, progress=s.progress, tensorboard=False, console=False)
         try:
             out = train_lib.train(c, env, params, demos, eval_env=curve_env, logger=logger, checkpointer=recorder)
+            if recorder.final is None:  # finished before (resumed at the end): evaluate the restored policies
+                recorder.final = {"env_steps": recorder.total_steps, "phat": recorder.final_eval(out.runner)}
         finally:
             if logger is not None:
                 logger.close()
+            if ckpt is not None:
+                ckpt.close()
         final = recorder.final
         rec = {"algo": c.algo, "ablation": name if name in ABLATIONS else None, "label": label, "same_run_as": None,
                "config": config_to_dict(c), "curve": recorder.curve, "final": final,
