@@ -179,9 +179,9 @@ BASELINES: dict[str, Preset] = {
     "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False, train=_SAC_TRAIN,
                      per_env=_SAC_PER_ENV),
     # DrQ's config.yml: batch 128, lr 1e-3, critic tau 0.01; its DrQ-style encoder is 'code'
+    # DrQ: its actor reads the critic's detached encoder
     "sac_drq": Preset(dict(_SAC, target_augs=2, q_augs=2, encoder="code", actor_encoder="critic"), use_demos=False,
-                      rsi=False,
-                      image_only=True, train=_SAC_TRAIN),  # (DrQ: actor on the critic's detached encoder)
+                      rsi=False, image_only=True, train=_SAC_TRAIN),
     # CURL: RAD-style single random-shift view for the RL losses + the contrastive term
     # CURL's image lr 3e-4 (1e-4 on Cloth Fold)
     "sac_curl": Preset(dict(_SAC, target_augs=1, q_augs=1, curl_weight=1.0, encoder="code", actor_lr=3e-4,
