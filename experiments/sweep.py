@@ -67,7 +67,13 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(2) from None
     print(f"command: {command}")
     print(f"device: {device_info()['devices']}")
-    res = run_sweep(s, command=command)
+    from dmfd_jax.checkpoint import CheckpointError
+
+    try:
+        res = run_sweep(s, command=command)
+    except CheckpointError as err:  # e.g. --out holds checkpoints of other settings: nothing is overwritten
+        print(f"error: {err} (a sweep resumes from its --out folder: give another --out)", file=sys.stderr)
+        raise SystemExit(2) from None
     curve = plot_learning_curves(res.results, os.path.join(out, "learning_curves.png"))
     rows = table_rows(evaluation_records(res.results))
     md = to_markdown(rows)

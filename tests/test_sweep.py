@@ -407,3 +407,10 @@ def test_cli_sweep_resumes_from_its_checkpoints(tmp_path, cache_dir):
     for r in (resumed, again):
         assert r["curve"][0]["phat"] == sentinel
         assert r["curve"][1:] == whole["curve"][1:] and r["final"] == whole["final"]
+    # other settings into the same folder: one error line, the checkpoints left alone
+    cmd = [sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), *args, "agent.gamma=0.5",  # (in --set)
+           "--total-env-steps", "8", "--out", str(tmp_path / "cut")]
+    p = subprocess.run(cmd, cwd=ROOT, env=sub_env(cache_dir), capture_output=True, text=True, timeout=600)
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and len(lines) == 1 and "another --out" in lines[0], p.stderr[-2000:]
+    assert json.loads(curve_file.read_text())["curve"][0]["phat"] == sentinel
