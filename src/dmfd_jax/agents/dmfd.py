@@ -409,8 +409,6 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
         (l_pi, aux), (g_a, g_w) = jax.value_and_grad(actor_loss_fn, argnums=(0, 1), has_aux=True)(actor_in, w0)
         upd, actor_opt_state = actor_tx.update(g_a, state.actor_opt_state, actor_in)
         actor_params = optax.apply_updates(actor_in, upd)
-        if share:  # the critic owns the encoder (undo weight decay's move of the copy)
-            actor_params = with_critic_encoder(actor_params, critic_params)
         agent_aux = state.aux
         if use_curl:
             upd, w_opt_state = curl_tx.update(g_w, state.aux["w_opt_state"], w0)
@@ -436,8 +434,8 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
             log_alpha, alpha_opt_state = keep((log_alpha, alpha_opt_state), (state.log_alpha, state.alpha_opt_state))
             agent_aux = keep(agent_aux, state.aux)
             target_critic_params = keep(target_critic_params, state.target_critic_params)
-            if share:  # the acting encoder is always the current critic's
-                actor_params = with_critic_encoder(actor_params, critic_params)
+        if share:  # the critic owns the encoder: the acting copy is always the current critic's (this also
+            actor_params = with_critic_encoder(actor_params, critic_params)  # undoes weight decay's move of it)
 
         new = AgentState(actor_params=actor_params, critic_params=critic_params,
                          target_critic_params=target_critic_params, actor_opt_state=actor_opt_state,
