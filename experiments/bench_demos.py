@@ -21,7 +21,7 @@ import jax
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import demos  # noqa: E402
+from dmfd_jax import demos, provenance  # noqa: E402
 from dmfd_jax import env as dmfd_env  # noqa: E402
 
 
@@ -32,7 +32,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--episodes", type=int, default=1024)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--commit", default="", help="commit stamped into the record")
+    ap.add_argument("--commit", default=None, help="commit stamped into the record (default: this checkout's)")
     a = ap.parse_args(argv)
     env, params = dmfd_env.make(a.env, num_envs=a.batch, obs_mode=a.obs)
     dev = jax.devices()[0]
@@ -50,7 +50,7 @@ def main(argv=None) -> dict:
            "projected_8000_s": round(8000 / rate, 1),
            "projection": f"8000 episodes at the rate of {a.episodes} timed episodes (batch {a.batch})",
            "expert_p_hat_mean": float(data.final_normalized_performance.mean()),
-           "commit": a.commit, "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])]),
+           "commit": a.commit or provenance.commit(), "command": provenance.command(),
            "jax": jax.__version__, "host": platform.node()}
     print(json.dumps(rec))
     out = a.out or ROOT / "experiments" / "results" / f"bench_demos_{name}.json"

@@ -14,7 +14,6 @@ import os
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -85,53 +84,16 @@ def main(args: EvalArgs) -> dict:
         result["learning_curve"] = curve
         print(f"learning curve: {curve}")
     if args.gif:
-        result["gif"] = write_policy_gif(env, params, agent, jax.tree.map(lambda x: x[0], actor_params),
-                                         os.path.join(args.run_dir, "final_policy.gif"))
+        from dmfd_jax.rollout import try_write_episode_gif
+
+        seed0 = jax.tree.map(lambda x: x[0], actor_params)
+        result["gif"] = try_write_episode_gif(env, params, lambda obs: agent.act(seed0, obs),
+                                              os.path.join(args.run_dir, "final_policy.gif"))
     out = args.out or os.path.join(args.run_dir, "final_eval_protocol.json")
     with open(out, "w") as f:
         json.dump(result, f, indent=2)
     print(f"results: {out}")
     return result
-
-
-def write_policy_gif(env, params, agent, actor_params, path: str) -> str | None:
-    """One deterministic episode of env 0 rendered with ``env.render``; None (and a note) if the env
-    cannot render or the writer is unavailable."""
-    if not hasattr(env, "render"):
-        print("gif: skipped (the env has no render method)")
-        return None
-    try:
-        from dmfd_jax.render import write_gif
-    except Exception as err:  # noqa: BLE001 - the renderer needs Warp; optional here
-        print(f"gif: skipped ({type(err).__name__}: {err})")
-        return None
-
-    def frame(state):
-        if hasattr(state, "sim") and hasattr(state, "model"):  # the simulator tasks: render(sim, model)
-            return env.render(state.sim, state.model)[0]
-        return env.render(state, params)[0]  # the probe
-
-    @jax.jit
-    def rollout(key):
-        state, ts = env.reset(key, params)
-
-        def body(carry, k):
-            state, ts = carry
-            state, ts = env.step(k, state, jnp.clip(agent.act(actor_params, ts.obs), -1, 1), params)
-            return (state, ts), frame(state)
-
-        first = frame(state)
-        _, frames = jax.lax.scan(body, (state, ts), jax.random.split(key, env.horizon))
-        return jnp.concatenate([first[None], frames], axis=0)
-
-    try:
-        frames = np.asarray(rollout(jax.random.PRNGKey(0)))
-        out = write_gif(frames, path)
-    except Exception as err:  # noqa: BLE001
-        print(f"gif: skipped ({type(err).__name__}: {err})")
-        return None
-    print(f"gif: {out}")
-    return out
 
 
 if __name__ == "__main__":

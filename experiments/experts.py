@@ -24,7 +24,7 @@ import jax
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import demos  # noqa: E402
+from dmfd_jax import demos, provenance  # noqa: E402
 from dmfd_jax import env as dmfd_env  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results" / "experts.json"
@@ -61,7 +61,7 @@ def cmd_generate(args) -> None:
     out = args.out or ROOT / "data" / "demos" / f"{env.name}_{args.obs}_{args.episodes}"
     print(f"[experts] {env.name}: {args.episodes} episodes x {env.horizon} steps, obs={args.obs}, "
           f"batch {env.num_envs}, grid {env.task.nx}x{env.task.ny}, {device_name()}")
-    data = demos.generate(env, params, jax.random.key(args.seed), args.episodes, progress=progress)
+    data = demos.generate(env, params, jax.random.key(args.seed), args.episodes, progress=progress, noise=args.noise)
     npz, man = demos.save(data, out)
     mb = npz.stat().st_size / 2**20
     print(f"[experts] p_hat(H): {fmt(data.meta['normalized_performance'])} (paper expert {PAPER.get(env.name, '?')})")
@@ -81,7 +81,8 @@ def cmd_eval(args) -> None:
         rec = {"task": env.name, "resolution": env.task.nx, "episodes": int(args.episodes), **s,
                "horizon": env.horizon, "batch": env.num_envs, "device": device_name(), "backend": args.backend,
                "seconds": round(seconds, 1), "paper_expert": PAPER.get(env.name),
-               "host": platform.node(), "date": time.strftime("%Y-%m-%d")}
+               "host": platform.node(), "date": time.strftime("%Y-%m-%d"), "commit": provenance.commit(),
+               "command": provenance.command()}
         print(f"[eval] {env.name} (res {env.task.nx}, H {env.horizon}, {args.episodes} eps): {fmt(s)}; "
               f"paper {PAPER.get(env.name)}; {seconds:.0f} s", flush=True)
         key = (rec["task"], rec["resolution"], rec["horizon"])
@@ -105,6 +106,8 @@ def main(argv=None) -> None:
     ap.add_argument("--bank-size", type=int, default=None)
     ap.add_argument("--backend", choices=("warp", "jax"), default="warp")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", type=float, default=0.0, help="DART noise: std of the Gaussian added to the "
+                    "executed picker moves, spread from 0 to this over each batch (demos.generate)")
     args = ap.parse_args(argv)
     if args.batch is None:
         args.batch = min(args.episodes, 100 if jax.default_backend() == "gpu" else 8)

@@ -14,6 +14,10 @@ import json
 import os
 import sys
 
+import jax
+import numpy as np
+
+from dmfd_jax.agents.dmfd import make_agent
 from dmfd_jax.train import TrainConfig, config_to_dict, get_demos, make_env, resolve_config
 
 
@@ -42,6 +46,13 @@ def main(config: TrainConfig) -> dict:
             print(f"error: {err}", file=sys.stderr)
             raise SystemExit(2) from None
     ckpt.close()
+    if config.gif:  # seed 0's final policy, from the task camera at a watchable size
+        from dmfd_jax.rollout import try_write_episode_gif
+
+        agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
+        seed0 = jax.tree.map(lambda x: np.asarray(x)[0], result.runner.agent.actor_params)
+        try_write_episode_gif(eval_env, params, lambda obs: agent.act(seed0, obs),
+                              os.path.join(config.run_dir, "final_policy.gif"))
     final = result.history[-1] if result.history else {}
     summary = {"env": config.env, "algo": config.algo, "obs_mode": config.obs_mode,
                "env_steps": result.chunks_done * config.chunk_env_steps, "num_seeds": config.num_seeds,

@@ -120,3 +120,24 @@ def test_experts_cli_writes_dataset(tmp_path, cache):
     assert "p_hat(H): mean" in r.stdout
     data = demos.load(out)
     assert data.episodes == 2 and data.horizon == 4
+
+
+def test_dart_noise_moves_only_the_pickers(rope):
+    env, params, clean = rope
+    noisy = demos.generate(env, params, jax.random.key(0), 3, noise=0.5)
+    a, b = clean.arrays["actions"], noisy.arrays["actions"]
+    # the first env of each batch keeps sigma 0: its episode is the clean expert's, bit for bit
+    np.testing.assert_array_equal(a[0], b[0])
+    pick = np.arange(env.action_dim) % 4 == 3
+    assert not np.allclose(a[1][..., ~pick], b[1][..., ~pick])  # the moves of env 1 got noise
+    assert set(np.unique(b[..., pick])) <= {-1.0, 1.0}  # the grasp flags did not
+    assert np.all(np.abs(b) <= 1.0)
+    assert noisy.meta["noise"] == 0.5
+    # the stored action is the executed one: replaying it reproduces the noisy episode's observations
+    batch_key = jax.random.split(jax.random.key(0), 2)[0]  # generate's key of the first batch of envs
+    state, ts = env.reset(jax.random.split(batch_key)[0], params)
+    for t in range(env.horizon):
+        np.testing.assert_allclose(np.asarray(ts.obs.state)[:2], noisy.arrays["obs"][:2, t], atol=1e-5)
+        state, ts = env.step(jax.random.key(t), state, b[:2, t], params)
+    with pytest.raises(ValueError, match="noise"):
+        demos.generate(env, params, jax.random.key(0), 1, noise=-0.1)

@@ -106,12 +106,22 @@ class Dataset:
 # ------------------------------------------------------------------------------------------
 
 
+def noisy_action(key, action: jnp.ndarray, noise: jnp.ndarray, num_pickers: int) -> jnp.ndarray:
+    """The expert's action [E, 4 P] with N(0, noise^2) added to each picker's move [dx, dy, dz] (not to
+    the grasp flag), clipped to [-1, 1]; ``noise`` is [] or per env [E]."""
+    e = action.shape[0]
+    n = jax.random.normal(key, (e, num_pickers, 3)) * jnp.reshape(noise, (-1, 1, 1))
+    n = jnp.concatenate([n, jnp.zeros((e, num_pickers, 1))], -1).reshape(action.shape)
+    return jnp.clip(action + n, -1.0, 1.0)
+
+
 def _rollout_fn(env: TaskEnv):
-    """jit(key, params) -> one batch of E expert episodes, time-major."""
+    """jit(key, params, noise) -> one batch of E expert episodes, time-major (see :func:`generate`)."""
     expert = env.expert
+    pickers = env.task.num_pickers
 
     @jax.jit
-    def rollout(key, params):
+    def rollout(key, params, noise):
         k_reset, k_run = jax.random.split(key)
         state, ts = env.reset(k_reset, params)
         es = expert.init(state, params)
@@ -120,6 +130,7 @@ def _rollout_fn(env: TaskEnv):
             state, ts, es = carry
             before = (state.sim, ts.obs)
             es, action = expert.act(k, es, state, params)
+            action = noisy_action(jax.random.fold_in(k, 17), action, noise, pickers)
             state, ts = env.step(k, state, action, params)
             rec = {"state": before[0], "obs": before[1], "action": action, "reward": ts.reward,
                    "terminated": ts.terminated, "truncated": ts.truncated,
@@ -132,18 +143,28 @@ def _rollout_fn(env: TaskEnv):
     return rollout
 
 
-def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None) -> Dataset:
+def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None, noise: float = 0.0) -> Dataset:
     """``episodes`` full-horizon expert episodes from bank resets, ``env.num_envs`` at a time.
 
-    ``progress(done, total, seconds)`` is called after each batch."""
+    ``noise`` > 0 makes the demos cover the states around the expert's path (DART, Laskey et al. 2017):
+    the *executed* action is the expert's plus N(0, sigma^2) on the picker moves, with sigma spread
+    evenly from 0 to ``noise`` over each batch of envs, so every batch keeps one clean expert episode.
+    The expert is closed loop (it steers back to its grasp point, arc and targets), so the next
+    actions show how to recover. The executed action is what is stored: (obs, action, next obs) stay
+    one real transition for the critic, and behaviour cloning on them regresses to the expert's mean
+    action (the noise has zero mean). ``progress(done, total, seconds)`` is called after each batch."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not (np.isfinite(noise) and 0.0 <= noise <= 1.0):
+        raise ValueError(f"noise must be in [0, 1] (a std of the normalised action), got {noise}")
     rollout = _rollout_fn(env)
+    e = env.num_envs
+    sigma = jnp.asarray(noise * np.arange(e) / max(e - 1, 1), jnp.float32)
     chunks: list[dict[str, np.ndarray]] = []
     t0 = time.perf_counter()
     done = 0
     for k in jax.random.split(key, -(-episodes // env.num_envs)):
-        rec, last_obs, model = jax.device_get(rollout(k, params))
+        rec, last_obs, model = jax.device_get(rollout(k, params, sigma))
         tm = lambda x: np.swapaxes(np.asarray(x), 0, 1)  # [T, E, ...] -> [E, T, ...]
         c = {"obs": np.concatenate([tm(rec["obs"].state), np.asarray(last_obs.state)[:, None]], 1),
              "actions": tm(rec["action"]), "rewards": tm(rec["reward"]),
@@ -168,7 +189,7 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None)
     meta = {"format_version": FORMAT_VERSION, "env": env.name, "task": env.spec.task, "env_hash": env_hash(env),
             "obs_mode": env.obs_mode, "episodes": int(episodes), "horizon": env.horizon,
             "grid": [env.task.nx, env.task.ny], "num_pickers": env.task.num_pickers,
-            "generated_s": round(time.perf_counter() - t0, 2),
+            "generated_s": round(time.perf_counter() - t0, 2), "noise": float(noise),
             "normalized_performance": summary(p_hat)}
     return Dataset(arrays=arrays, meta=meta)
 

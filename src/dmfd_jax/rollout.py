@@ -47,11 +47,31 @@ def policy_frames(env, params, act, key, size: int = 128) -> np.ndarray:
     return np.asarray(run(key))
 
 
-def write_policy_gif(policy, path: str, seed_index: int = 0, key=None, size: int = 128, fps: float = 12.5) -> str:
-    """GIF of seed ``seed_index``'s deterministic policy from a :class:`dmfd_jax.sweep.Policy`."""
+VIDEO_SIZE = 256
+"""Pixels per side of policy videos: a size a person can watch (the observation is 32 px)."""
+
+
+def write_episode_gif(env, params, act, path: str, key=None, size: int = VIDEO_SIZE, fps: float = 12.5) -> str:
+    """GIF of one episode of env 0 under ``act(obs) -> action``, rendered from the task camera at ``size``."""
     from .render.video import write_gif
 
-    actor = jax.tree.map(lambda x: x[seed_index], policy.actor_params)
-    frames = policy_frames(policy.env, policy.params, lambda obs: policy.agent.act(actor, obs),
-                           jax.random.PRNGKey(0) if key is None else key, size)
+    frames = policy_frames(env, params, act, jax.random.PRNGKey(0) if key is None else key, size)
     return write_gif(frames, path, fps=fps)
+
+
+def try_write_episode_gif(env, params, act, path: str, size: int = VIDEO_SIZE) -> str | None:
+    """:func:`write_episode_gif`, or None with the reason printed when it cannot be written (a video is a
+    by-product of a run: a missing renderer or writer must not lose the run's results)."""
+    try:
+        out = write_episode_gif(env, params, act, path, size=size)
+    except Exception as err:  # noqa: BLE001
+        print(f"gif: skipped ({type(err).__name__}: {err})")
+        return None
+    print(f"gif: {out}")
+    return out
+
+
+def write_policy_gif(policy, path: str, seed_index: int = 0, key=None, size: int = 128, fps: float = 12.5) -> str:
+    """GIF of seed ``seed_index``'s deterministic policy from a :class:`dmfd_jax.sweep.Policy`."""
+    actor = jax.tree.map(lambda x: x[seed_index], policy.actor_params)
+    return write_episode_gif(policy.env, policy.params, lambda obs: policy.agent.act(actor, obs), path, key, size, fps)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from .agents import losses
 from .agents.dmfd import (
     ALGOS,
     AgentConfig,
@@ -86,6 +87,16 @@ class TrainConfig:
     """Pre-fill the buffer with demonstrations (None: preset; all but sac)."""
     demo_episodes: int | None = None
     """Expert episodes to generate when no demos_path is given (None: 8000 as the paper, or the budget's)."""
+    demo_noise: float | None = None
+    """DART noise of the generated demos: std of the Gaussian added to the expert's executed picker moves,
+    spread from 0 to this over each batch (None: the budget's; the paper's demos are noise-free, 0)."""
+    reward_norm: bool | None = None
+    """Divide every reward (demos and online) by the demo transitions' mean |reward|, so returns are O(1)
+    and the critic fits within a short run (None: the budget's; the paper keeps the raw x50 rewards). Needs
+    demos; p_hat is unchanged."""
+    offline_updates: int | None = None
+    """Gradient updates of the agent's own loss on the demo rows alone before the first env step (AWAC's
+    offline phase; None: the budget's; the paper has none, 0)."""
     demo_copies: int = 1
     """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
@@ -116,6 +127,8 @@ class TrainConfig:
     """Show a progress bar with rate and ETA."""
     tensorboard: bool = True
     """Write TensorBoard events when tensorboardX is installed."""
+    gif: bool = True
+    """experiments/train.py: write final_policy.gif (seed 0's final policy, 256 px from the task camera)."""
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     """Agent hyper-parameters."""
 
@@ -128,12 +141,13 @@ class TrainConfig:
 # count, so it continues bit for bit (train() says so in one line when the count differs; the
 # Checkpointer itself can restore onto any mesh).
 RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
-                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes")
+                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes", "gif")
 
 
 # Valid placeholder values of the resumable fields (the memo key of the compiled programs ignores them).
 _NEUTRAL = dict(total_env_steps=1, eval_every=0, eval_episodes=1, checkpoint_every=0, keep_checkpoints=1,
-                run_dir="", resume=False, progress=False, tensorboard=False, demos_path=None, demo_episodes=0)
+                run_dir="", resume=False, progress=False, tensorboard=False, demos_path=None, demo_episodes=0,
+                gif=False)
 assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
 # The compiled programs' memo ignores the resumable fields except the demo ones: the number of demo
 # episodes sets the shape of the RSI bank in ``params``, so another count is another program (sharing
@@ -141,18 +155,34 @@ assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
 _MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes", "demos_path")}
 
 
-# The 'cpu' budget: what finishes within 15 minutes on a 2-core machine. Measured: `make train
-# ENV=cloth_fold_diag` took 8 min 7 s on the 2-core dev machine, but its evaluation p_hat stayed at
-# ~0.0004 (no visible learning at this budget); a 6,000-step / 64-demo budget ran past 15 minutes.
-# Only fields left at None (and the agent width, see TrainConfig.budget) are filled from it.
-CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8,
-                  hidden_dim=256, eval_every=500, chunk_env_steps=500, num_envs=10)
-# The rope simulates ~100x faster than the cloth on a CPU, so its CPU run can be 10x longer. Measured
-# on the 2-core machine, `make train ENV=straighten_rope` (state) takes 2 min 45 s; over two runs its eval
-# p_hat (10 episodes) moved between 0.45 and 0.80 (0.64 and 0.56 at the end) against 0.47 for random
-# actions: some learning, not yet reliable at this budget.
+# The 'cpu' budget: a run that finishes within 15 minutes on a 2-core machine (`make train` there), so the
+# learning has to come from the demonstrations. What differs from the paper, and why:
+# * demo_noise (DART): one start state and a deterministic expert give one trajectory; noisy executions
+#   with the expert steering back show the policy how to recover from its own small errors;
+# * offline_updates (AWAC's offline phase): the agent's own loss on the demos before the first env step,
+#   because the cloth simulates only a few env steps per second on a CPU;
+# * reward_norm: the x50 rewards put Q in the thousands; scaled to O(1) the critic fits in a short run;
+# * agent: 256-wide relu networks (the public code's state activation), standardised states (obs_norm),
+#   learning rate 1e-3 - applied only where the ALGO preset sets nothing (baselines keep their settings).
+# The figures these give are in experiments/results/learning_cpu.json (experiments/learning_check.py).
+# Only fields left at None (or, for the agent and the loop sizes, at their defaults) are filled from it.
+CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, demo_noise=0.0,
+                  offline_updates=2_000, reward_norm=True, eval_every=500, chunk_env_steps=500, num_envs=10,
+                  agent=dict(hidden_dim=256, obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
+_CPU_CLOTH_DIAG = dict(total_env_steps_state=500, demo_episodes=20, demo_noise=0.08, offline_updates=10_000,
+                       eval_every=0)
+# The rope simulates ~100x faster than the cloth on a CPU, so its CPU run can be 10x longer.
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
-                                              chunk_env_steps=2_000)}
+                                              chunk_env_steps=2_000),
+                      "cloth_fold_diag": _CPU_CLOTH_DIAG, "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG,
+                      "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
+
+
+def budget_values(config: TrainConfig) -> dict:
+    """The resolved budget's values for this env ({} for the paper's budget)."""
+    if resolve_budget(config.budget) == "paper":
+        return {}
+    return {**CPU_BUDGET, **CPU_BUDGET_PER_ENV.get(config.env, {})}
 
 
 def resolve_budget(budget: str) -> str:
@@ -169,19 +199,37 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     if budget == "paper":
         return dataclasses.replace(config, budget=budget)
     image = config.obs_mode == "image"
-    b = {**CPU_BUDGET, **CPU_BUDGET_PER_ENV.get(config.env, {})}
+    b = budget_values(config)
     fill: dict[str, Any] = {"budget": budget}
     if config.total_env_steps is None:
         fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
-    if config.demo_episodes is None:
-        fill["demo_episodes"] = b["demo_episodes"]
+    for name in ("demo_episodes", "demo_noise"):
+        if getattr(config, name) is None:
+            fill[name] = b[name]
+    # the offline phase and the reward scale come from the demos: only where the method has demos
+    preset = ALGOS.get(config.algo, ALGOS["dmfd"])  # an unknown ALGO is reported by resolve_config
+    uses_demos = config.use_demos if config.use_demos is not None else preset.use_demos
+    if config.reward_norm is None:
+        fill["reward_norm"] = b["reward_norm"] and uses_demos
+    if config.offline_updates is None:
+        fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
     defaults = TrainConfig()
     for name in ("eval_every", "chunk_env_steps", "num_envs"):
         if getattr(config, name) == getattr(defaults, name):
             fill[name] = b[name]
-    if config.agent.hidden_dim == AgentConfig().hidden_dim:
-        fill["agent"] = dataclasses.replace(config.agent, hidden_dim=b["hidden_dim"])
     return dataclasses.replace(config, **fill)
+
+
+def apply_budget_agent(agent: AgentConfig, config: TrainConfig) -> AgentConfig:
+    """The budget's agent values, after the ALGO preset: only fields still at their AgentConfig default that
+    the preset does not set (so the baselines keep their published widths and learning rates)."""
+    values = budget_values(config).get("agent", {})
+    preset = ALGOS[config.algo]
+    per_env = {k for prefix, extra in preset.per_env.items() if config.env.startswith(prefix) for k in extra}
+    defaults = AgentConfig()
+    fill = {k: v for k, v in values.items()
+            if getattr(agent, k) == getattr(defaults, k) and k not in preset.agent and k not in per_env}
+    return dataclasses.replace(agent, **fill)
 
 
 def resolve_config(config: TrainConfig) -> TrainConfig:
@@ -211,9 +259,15 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         fill["random_steps"] = preset.train.get("random_steps", 0)
     if config.demo_episodes is None:
         fill["demo_episodes"] = 8000
+    if config.demo_noise is None:
+        fill["demo_noise"] = 0.0
+    if config.offline_updates is None:
+        fill["offline_updates"] = 0
+    if config.reward_norm is None:
+        fill["reward_norm"] = False
     if config.run_dir is None:
         fill["run_dir"] = f"runs/{config.env}_{config.obs_mode}_{config.algo}_seed{config.seed}"
-    fill["agent"] = resolve_agent_config(config.agent, config.algo, config.env)
+    fill["agent"] = apply_budget_agent(resolve_agent_config(config.agent, config.algo, config.env), config)
     fill["num_devices"] = resolve_num_devices(config.num_devices, config.num_seeds)
     c = dataclasses.replace(config, **fill)
     check_config(c)
@@ -227,7 +281,7 @@ def check_config(c: TrainConfig) -> None:
                  "keep_checkpoints", "demo_copies"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
-    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes", "random_steps"):
+    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes", "random_steps", "offline_updates"):
         if getattr(c, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
     if c.chunk_env_steps % c.num_envs:
@@ -235,6 +289,12 @@ def check_config(c: TrainConfig) -> None:
     u = c.updates_per_step * c.num_envs
     if c.updates_per_step < 0 or abs(u - round(u)) > 1e-9:
         raise ValueError(f"updates_per_step * num_envs must be a non-negative integer, got {u}")
+    if not 0.0 <= c.demo_noise <= 1.0:
+        raise ValueError(f"demo_noise must be in [0, 1] (a std of the normalised action), got {c.demo_noise}")
+    if c.reward_norm and not c.use_demos:
+        raise ValueError("reward_norm takes its scale from the demos: it needs use_demos")
+    if c.offline_updates > 0 and not c.use_demos:
+        raise ValueError("offline_updates train on the demo rows: they need use_demos")
     if not 0.0 <= c.rsi_prob <= 1.0:
         raise ValueError(f"rsi_prob must be in [0, 1], got {c.rsi_prob}")
     if c.rsi_prob > 0 and not c.use_demos:
@@ -276,6 +336,36 @@ class RunnerState:
     env_steps: jnp.ndarray
     ep_return: jnp.ndarray
     rsi_episode: jnp.ndarray
+    probe: Transition
+    probe_return: jnp.ndarray
+
+
+PROBE_ROWS = 256
+"""Demo rows (evenly spaced) that the per-chunk diagnostics evaluate: Q(s, a_demo) against their
+discounted Monte-Carlo return, log pi(a_demo|s) and the policy's action error."""
+
+
+def probe_rows(demos: Transition, gamma: float, n: int = PROBE_ROWS) -> tuple[Transition, jnp.ndarray]:
+    """``n`` evenly spaced demo rows and the discounted return of each from its episode's rewards
+    (the horizon ends an episode, as DMfD's critic treats it)."""
+    done = demos.terminated | demos.truncated
+    returns = losses.discounted_returns(demos.reward, done, gamma)
+    total = demos.reward.shape[0]
+    idx = jnp.round(jnp.linspace(0, total - 1, min(n, total))).astype(jnp.int32)
+    return jax.tree.map(lambda x: x[idx], demos), returns[idx]
+
+
+def probe_metrics(agent, agent_state, probe: Transition, probe_return: jnp.ndarray) -> dict:
+    """The diagnostics of issue-tracker #12 on the probe rows: what the critic thinks of the demo actions
+    against what they earned, and how far the policy is from imitating them."""
+    mean, log_std = agent.actor.apply(agent_state.actor_params, probe.obs)
+    out = dict(demo_log_prob=jnp.mean(losses.gaussian_log_prob(mean, log_std, probe.action)),
+               demo_action_mse=jnp.mean((mean - probe.action) ** 2),
+               demo_mc_return=jnp.mean(probe_return))
+    if agent.critic is not None:
+        q = jnp.min(agent.critic.apply(agent_state.critic_params, probe.obs, probe.action), axis=0)
+        out.update(demo_q=jnp.mean(q), demo_q_minus_return=jnp.mean(q - probe_return))
+    return out
 
 
 class Train(NamedTuple):
@@ -358,17 +448,25 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         if c.use_demos:
             demo_rows = demos.replace(is_demo=jnp.ones_like(demos.is_demo, dtype=bool))
         buf = buffer.init(example, demo_rows)
-        agent_state = agent.init(k_agent, jax.tree.map(lambda x: x[:1], ts.obs))
+        # obs_norm standardises by the demo rows (the states the agent first learns from), else the resets
+        states = demo_rows.obs.state if demo_rows is not None else ts.obs.state
+        agent_state = agent.init(k_agent, jax.tree.map(lambda x: x[:1], ts.obs), states)
         if c.agent.bc_pretrain_steps > 0:  # SAC-BC: the actor starts from a BC fit of the demos
             from .agents.baselines import bc_pretrain
 
             agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
+        if c.offline_updates > 0:  # AWAC's offline phase: the agent's own loss on the demo rows alone
+            agent_state, _ = _update_steps(agent_state, buf, jax.random.fold_in(k_agent, 2), c.offline_updates)
+        if demo_rows is not None:
+            probe, probe_return = probe_rows(demo_rows, c.agent.gamma)
+        else:  # no demos: a placeholder of the same kind (keeps the checkpoint layout fixed); never read
+            probe, probe_return = jax.tree.map(lambda x: x[None], example), jnp.zeros((1,), jnp.float32)
         return RunnerState(agent=agent_state, buffer=buf, env_state=env_state, timestep=ts, key=key,
                            env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(e, jnp.float32),
-                           rsi_episode=jnp.zeros(e, bool))
+                           rsi_episode=jnp.zeros(e, bool), probe=probe, probe_return=probe_return)
 
-    def _updates(agent_state, buf, key):
-        """``num_updates`` gradient steps; the buffer is read-only here (closed over, not carried)."""
+    def _update_steps(agent_state, buf, key, n: int):
+        """``n`` gradient steps; the buffer is read-only here (closed over, not carried)."""
 
         # BC: the filled part seen by sample() is the protected demo rows (online rows are never drawn)
         src = buf.replace(size=buf.protected) if demo_only else buf
@@ -378,8 +476,11 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
             batch = buffer.sample(src, k_sample, batch_size)
             return agent.update(agent_state, batch, k_update)
 
-        agent_state, m = jax.lax.scan(step, agent_state, jax.random.split(key, num_updates))
+        agent_state, m = jax.lax.scan(step, agent_state, jax.random.split(key, n))
         return agent_state, jax.tree.map(jnp.mean, m)
+
+    def _updates(agent_state, buf, key):
+        return _update_steps(agent_state, buf, key, num_updates)
 
     def _iteration(runner: RunnerState, params):
         key, k_act, k_step, k_rsi, k_reset, k_upd = jax.random.split(runner.key, 6)
@@ -416,9 +517,9 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         if num_updates > 0:
             agent_state, upd_metrics = _updates(agent_state, buf, k_upd)
 
-        runner = RunnerState(agent=agent_state, buffer=buf, env_state=env_state, timestep=ts_new, key=key,
-                             env_steps=runner.env_steps + e, ep_return=jnp.where(done, 0.0, ep_return),
-                             rsi_episode=jnp.where(done, mask, runner.rsi_episode))
+        runner = runner.replace(agent=agent_state, buffer=buf, env_state=env_state, timestep=ts_new, key=key,
+                                env_steps=runner.env_steps + e, ep_return=jnp.where(done, 0.0, ep_return),
+                                rsi_episode=jnp.where(done, mask, runner.rsi_episode))
         return runner, (upd_metrics, stats)
 
     def train_chunk(runner: RunnerState, params):
@@ -433,6 +534,8 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
                        demo_fraction=jnp.sum(runner.buffer.data.is_demo.astype(jnp.float32))
                        / jnp.maximum(runner.buffer.size, 1),
                        env_steps=runner.env_steps.astype(jnp.float32))
+        if c.use_demos:
+            metrics.update(probe_metrics(agent, runner.agent, runner.probe, runner.probe_return))
         return runner, metrics
 
     def evaluate(runner: RunnerState, key, params):
@@ -708,10 +811,23 @@ def get_demos(config: TrainConfig, env, params, key=None):
     if config.demos_path:
         data = demos_lib.load(config.demos_path, env=env)
     else:
-        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1))
+        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1), noise=config.demo_noise)
     demos = transitions_from_dataset(data)
     check_demos(demos, env)
-    return repeat_demos(demos, config.demo_copies), demos_lib.with_demos(params, data, env=env)
+    params = demos_lib.with_demos(params, data, env=env)
+    if config.reward_norm:
+        demos, params = normalize_rewards(demos, params)
+    return repeat_demos(demos, config.demo_copies), params
+
+
+def normalize_rewards(demos: Transition, params):
+    """Demo rewards and the env's reward scale divided by the demos' mean |reward| (see
+    ``TrainConfig.reward_norm``): every reward the agent sees, offline and online, on one O(1) scale."""
+    scale = float(np.mean(np.abs(np.asarray(demos.reward, np.float64))))
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f"reward_norm: the demos' mean |reward| is {scale}; nothing to normalise by")
+    return (demos.replace(reward=(np.asarray(demos.reward) / scale).astype(np.float32)),
+            params.replace(reward_scale=params.reward_scale / scale))
 
 
 def repeat_demos(demos: Transition, copies: int) -> Transition:

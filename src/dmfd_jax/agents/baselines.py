@@ -19,7 +19,7 @@ from ..buffer import Transition
 from ..env import Observation
 from . import losses
 from .dmfd import Agent, AgentConfig, AgentState
-from .networks import Actor
+from .networks import Actor, set_state_norm
 
 
 def bc_loss_fn(c: AgentConfig, actor: Actor):
@@ -46,13 +46,13 @@ def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agen
     c = config
     dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
     actor = Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
-                  c.log_std_min, c.log_std_max, dtype)
+                  c.log_std_min, c.log_std_max, dtype, obs_norm=c.obs_norm)
     tx = bc_tx(c)
     loss_fn = bc_loss_fn(c, actor)
     zero = jnp.zeros((), jnp.float32)
 
-    def init(key, obs: Observation) -> AgentState:
-        params = actor.init(key, obs)
+    def init(key, obs: Observation, states=None) -> AgentState:
+        params = set_state_norm(actor.init(key, obs), obs.state if states is None else states)
         return AgentState(actor_params=params, critic_params=zero, target_critic_params=zero,
                           actor_opt_state=tx.init(params), critic_opt_state=zero, log_alpha=zero,
                           alpha_opt_state=zero, steps=jnp.zeros((), jnp.int32), aux=zero)

@@ -55,7 +55,7 @@ from flax import struct
 from ..buffer import Transition, random_shift
 from ..env import Observation
 from . import losses
-from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS, Actor, ImageEncoder, TwinCritic
+from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS, Actor, ImageEncoder, TwinCritic, set_state_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +107,9 @@ class AgentConfig:
     """Upper bound of log sigma (see log_std_min)."""
     compute_dtype: str = "float32"
     """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
+    obs_norm: bool = False
+    """Standardise the reduced state (actor and critics) by the demo rows' mean and std, fixed at init (the
+    paper feeds raw coordinates; the 'cpu' budget turns this on: a centimetre is then a visible input change)."""
     # --- baselines (reference_setup.md §9) ---
     objective: str = "rl"
     """'rl' (actor-critic, all presets but bc) or 'bc' (behaviour cloning: actor only, demo rows only)."""
@@ -291,12 +294,16 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
         raise ValueError("DrQ / CURL augmentations (target_augs, q_augs, curl_weight) need image observations")
     dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
     actor = Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
-                  c.log_std_min, c.log_std_max, dtype)
+                  c.log_std_min, c.log_std_max, dtype, obs_norm=c.obs_norm)
     if c.critic_inputs == "image" and not use_image:
         raise ValueError("critic_inputs 'image' needs image observations (obs_mode 'image')")
     critic = TwinCritic(use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim, dtype,
-                        inputs=c.critic_inputs)
-    actor_tx = optax.chain(optax.add_decayed_weights(c.actor_weight_decay), optax.adam(c.actor_lr))
+                        inputs=c.critic_inputs, obs_norm=c.obs_norm)
+    # weight decay on the trained parameters only (not on the obs_norm constants)
+    def decay_mask(p):
+        return {k: jax.tree.map(lambda _, k=k: k == "params", v) for k, v in p.items()}
+
+    actor_tx = optax.chain(optax.add_decayed_weights(c.actor_weight_decay, mask=decay_mask), optax.adam(c.actor_lr))
     critic_tx = optax.adam(c.critic_lr)
     alpha_tx = optax.adam(c.alpha_lr)
     target_entropy = -float(action_dim) if c.target_entropy is None else c.target_entropy
@@ -316,11 +323,13 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
         enc = jax.tree.map(lambda x: jax.lax.stop_gradient(x[0]), enc)
         return {**actor_params, "params": {**actor_params["params"], "ImageEncoder_0": enc}}
 
-    def init(key, obs: Observation) -> AgentState:
+    def init(key, obs: Observation, states: jnp.ndarray | None = None) -> AgentState:
+        """``states`` [N, D]: what ``obs_norm`` standardises by (the demo rows; None: ``obs.state``)."""
         ka, kc, kw = jax.random.split(key, 3)
         b = obs.state.shape[0]
-        actor_params = actor.init(ka, obs)
-        critic_params = critic.init(kc, obs, jnp.zeros((b, action_dim), jnp.float32))
+        states = obs.state if states is None else states
+        actor_params = set_state_norm(actor.init(ka, obs), states)
+        critic_params = set_state_norm(critic.init(kc, obs, jnp.zeros((b, action_dim), jnp.float32)), states)
         if share:
             actor_params = with_critic_encoder(actor_params, critic_params)
         log_alpha = jnp.asarray(jnp.log(c.entropy_alpha), jnp.float32)
@@ -396,7 +405,9 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
             l_e = losses.entropy_loss(logp_pi, q_pi, alpha)
             aux = dict(awac_loss=l_a, entropy_loss=l_e, log_prob_pi=jnp.mean(logp_pi),
                        log_prob_buffer=jnp.mean(logp_buf), adv_weight_max=jnp.max(wts),
-                       advantage=jnp.mean(q_old - q_pi), sigma=jnp.mean(jnp.exp(log_std)))
+                       adv_weight_ess=losses.effective_sample_size(wts),
+                       advantage=jnp.mean(q_old - q_pi), sigma=jnp.mean(jnp.exp(log_std)),
+                       policy_entropy=jnp.mean(losses.gaussian_entropy(log_std)))
             loss = losses.actor_loss(l_a, l_e, c.entropy_weight)
             if use_curl:  # InfoNCE on the actor's encoder (anchor: the view the actor is trained on)
                 z_anchor = encoder.apply(actor_encoder_params(params), obs_pi.image)
@@ -441,7 +452,10 @@ def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
                          target_critic_params=target_critic_params, actor_opt_state=actor_opt_state,
                          critic_opt_state=critic_opt_state, log_alpha=log_alpha,
                          alpha_opt_state=alpha_opt_state, steps=state.steps + 1, aux=agent_aux)
+        # critic loss over the targets' variance: ~1 means the critic explains nothing of the returns
         metrics = dict(critic_loss=l_q, actor_loss=l_pi, q=jnp.mean(q_buf), target=jnp.mean(target),
+                       critic_loss_rel=l_q / q_buf.shape[0] / jnp.maximum(jnp.var(target), 1e-12),
+                       batch_demo_fraction=jnp.mean(batch.is_demo.astype(jnp.float32)),
                        alpha=jnp.exp(log_alpha), **aux)
         return new, metrics
 

@@ -61,6 +61,32 @@ def advantage_weights(advantage: jnp.ndarray, beta: float) -> jnp.ndarray:
     return jax.lax.stop_gradient(b * jax.nn.softmax(advantage / beta))
 
 
+def effective_sample_size(weights: jnp.ndarray) -> jnp.ndarray:
+    """(sum w)^2 / sum w^2 over the batch, as a fraction of it: 1 for equal weights, 1/B when one
+    weight carries everything (the AWAC weights' diagnostic: near 1, the actor term is plain BC)."""
+    chex.assert_rank(weights, 1)
+    return jnp.sum(weights) ** 2 / jnp.maximum(jnp.sum(weights**2), 1e-30) / weights.shape[0]
+
+
+def gaussian_entropy(log_std: jnp.ndarray) -> jnp.ndarray:
+    """Entropy of a diagonal Gaussian, summed over the action axis: sum(log sigma + 0.5 log(2 pi e))."""
+    return jnp.sum(log_std + 0.5 * (LOG_2PI + 1.0), axis=-1)
+
+
+def discounted_returns(reward: jnp.ndarray, done: jnp.ndarray, gamma: float) -> jnp.ndarray:
+    """Monte-Carlo returns G_i = r_i + gamma (1 - done_i) G_{i+1} of flat rows in episode order (an
+    episode ends at a row with done set; nothing is bootstrapped past it). reward, done: [N] -> [N]."""
+    chex.assert_rank(reward, 1)
+
+    def back(g, x):
+        r, d = x
+        g = r + gamma * (1.0 - d.astype(jnp.float32)) * g
+        return g, g
+
+    _, out = jax.lax.scan(back, jnp.zeros((), jnp.float32), (reward.astype(jnp.float32), done), reverse=True)
+    return out
+
+
 def awac_loss(log_prob_buffer: jnp.ndarray, weights: jnp.ndarray) -> jnp.ndarray:
     """mean(-log pi(a_buf|s) * w), w constant. Both [B]."""
     chex.assert_equal_shape((log_prob_buffer, weights))

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from ..env import Observation
@@ -73,6 +74,33 @@ class MLP(nn.Module):
         return x
 
 
+OBS_NORM_MIN_STD = 0.01
+"""Floor of the standardisation's std (the reduced states are in metres): a coordinate that barely moves
+in the demos (a corner lying on the table) is not blown up into a huge input once the policy moves it."""
+
+
+class StateNorm(nn.Module):
+    """(x - mean) / std with mean and std in the ``obs_norm`` collection: constants set once from the
+    demonstrations (:func:`set_state_norm`), saved with the parameters, never trained (stop_gradient; the
+    actor's weight decay is masked to ``params``). Initialised to the identity."""
+
+    @nn.compact
+    def __call__(self, x):
+        mean = self.variable("obs_norm", "mean", jnp.zeros, x.shape[-1:], jnp.float32)
+        std = self.variable("obs_norm", "std", jnp.ones, x.shape[-1:], jnp.float32)
+        return (x - jax.lax.stop_gradient(mean.value)) / jax.lax.stop_gradient(std.value)
+
+
+def set_state_norm(variables, states: jnp.ndarray):
+    """``variables`` (of an Actor or TwinCritic) with their ``obs_norm`` constants set to the mean and the
+    (floored) std of ``states`` [N, D]; unchanged when the module has no StateNorm."""
+    if "obs_norm" not in variables:
+        return variables
+    mean = jnp.mean(states, axis=0).astype(jnp.float32)
+    std = jnp.maximum(jnp.std(states, axis=0), OBS_NORM_MIN_STD).astype(jnp.float32)
+    return {**variables, "obs_norm": {"StateNorm_0": {"mean": mean, "std": std}}}
+
+
 class Actor(nn.Module):
     """obs -> (mean [B, A], log_std [A]). Uses ``obs.image`` when ``use_image`` else ``obs.state``."""
 
@@ -85,13 +113,14 @@ class Actor(nn.Module):
     log_std_min: float = -6.0
     log_std_max: float = 0.0
     dtype: Any = jnp.float32
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: Observation):
         if self.use_image:
             x = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
         else:
-            x = obs.state.astype(self.dtype)
+            x = (StateNorm()(obs.state) if self.obs_norm else obs.state).astype(self.dtype)
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(x)
         mean = jnp.tanh(nn.Dense(self.action_dim, dtype=self.dtype)(x).astype(jnp.float32))
         theta = self.param("log_std_theta", nn.initializers.zeros, (self.action_dim,), jnp.float32)
@@ -139,9 +168,12 @@ class TwinCritic(nn.Module):
     dtype: Any = jnp.float32
     num_critics: int = 2
     inputs: str = "image+state"
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
+        if self.obs_norm:  # once for both critics, before the ensemble
+            obs = obs.replace(state=StateNorm()(obs.state))
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
         return ensemble(self.use_image, self.hidden_dim, self.activation, self.encoder, self.feature_dim,

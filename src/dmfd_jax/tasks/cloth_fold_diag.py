@@ -89,6 +89,7 @@ class DiagonalPlan(FoldPlan):
     """
 
     inset: int = 3
+    col_inset: int = 0                        # the grasped particle's column
     approach: tuple = (-0.037, 0.043, 0.022)
     drop_gap: float = 1.0                     # end height over the mirror particle, x self radius
     crease: float = 0.0                       # end short of the mirror particle, grid spacings
@@ -97,8 +98,14 @@ class DiagonalPlan(FoldPlan):
 
 
 # Tuned at the 40 x 40 default (one deterministic episode each; experiments/experts.py measures).
-PINNED_PLAN = DiagonalPlan(drop_gap=2.0)     # the layer lands over the pin box: release higher
-UNPINNED_PLAN = DiagonalPlan()
+# The grasp comes from straight above a particle 5 rows and 2 columns in from the corner, whose
+# mirror lies inside the picker's bounds: the picker's sphere then clears the cloth, and any picker
+# position within grasp_tol of the grasp point has that particle (or a neighbour) within reach, so a
+# policy that imitates the expert to a centimetre still grasps (the outside-the-edge grasp of the
+# first expert left half a millimetre of reach; BC policies missed it).
+UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), tol=0.01, grasp_tol=0.015,
+                             pick_in_descent=True, descend_speed=0.015, over_offset=(-0.05, 0.05))
+PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0)  # the layer lands over the pin box: release higher
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,7 +200,7 @@ class ClothFoldDiagonal(Task):
         if plan is None:
             plan = PINNED_PLAN if self.spec.object.pinned else UNPINNED_PLAN
         nx, ny = self.nx, self.ny
-        g = jnp.asarray([(ny - 1 - plan.inset) * nx])   # the particle the approach aims at
+        g = jnp.asarray([(ny - 1 - plan.inset) * nx + plan.col_inset])   # the particle the approach aims at
         approach = jnp.asarray(plan.approach, jnp.float32)
 
         def grasp_fn(env_state):

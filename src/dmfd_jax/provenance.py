@@ -1,0 +1,29 @@
+"""Where a measured number came from: the commit and the command, stamped into every results JSON
+(the README quotes numbers only from such files)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def commit() -> str:
+    """Short hash of HEAD, ``+dirty`` when tracked files differ from it; ``unknown`` outside a git checkout
+    (the GPU machine receives a copy of the tree without .git: pass the commit in there)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def command(argv: list[str] | None = None) -> str:
+    """The command line that ran this process (``python script args``)."""
+    args = sys.argv if argv is None else argv
+    return " ".join(["python", *args])

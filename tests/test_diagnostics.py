@@ -1,0 +1,74 @@
+"""The training diagnostics (issue #12 section 2): the advantage weights' ESS, the Monte-Carlo return
+helper, the state standardisation, and every diagnostic in the logged records of a probe run."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_train import probe_setup
+
+from dmfd_jax.agents import AgentConfig, losses
+from dmfd_jax.agents.networks import OBS_NORM_MIN_STD, Actor, set_state_norm
+from dmfd_jax.env import Observation
+from dmfd_jax.logging import Logger
+from dmfd_jax.train import TrainConfig, resolve_config, train
+
+
+def test_ess_equal_and_dominant_weights():
+    b = 64
+    assert float(losses.effective_sample_size(jnp.ones(b))) == pytest.approx(1.0)
+    w = losses.advantage_weights(jnp.zeros(b).at[3].set(1e4), 2.0)  # one advantage dominates
+    assert float(losses.effective_sample_size(w)) == pytest.approx(1.0 / b, rel=1e-5)
+    w = losses.advantage_weights(jnp.linspace(-1, 1, b), 2.0)
+    assert 1.0 / b < float(losses.effective_sample_size(w)) < 1.0
+
+
+def test_discounted_returns_by_hand():
+    r = jnp.array([1.0, 2.0, 3.0, 10.0, 20.0])
+    done = jnp.array([False, False, True, False, True])  # two episodes: [1, 2, 3] and [10, 20]
+    g = 0.9
+    want = [1 + g * 2 + g * g * 3, 2 + g * 3, 3.0, 10 + g * 20, 20.0]
+    np.testing.assert_allclose(losses.discounted_returns(r, done, g), want, rtol=1e-6)
+
+
+def test_gaussian_entropy_matches_formula():
+    log_std = jnp.array([-1.0, 0.5])
+    want = sum(0.5 * np.log(2 * np.pi * np.e * np.exp(2 * s)) for s in (-1.0, 0.5))
+    assert float(losses.gaussian_entropy(log_std)) == pytest.approx(want, rel=1e-6)
+
+
+def test_state_norm_standardises_and_is_not_trained():
+    actor = Actor(2, hidden_dim=8, obs_norm=True)
+    states = jnp.array([[0.0, 1.0, 5.0], [2.0, 1.0, 7.0]])
+    v = set_state_norm(actor.init(jax.random.PRNGKey(0), Observation(state=states)), states)
+    np.testing.assert_allclose(v["obs_norm"]["StateNorm_0"]["mean"], [1.0, 1.0, 6.0])
+    # std floored: the constant coordinate is divided by the floor, not by ~0
+    np.testing.assert_allclose(v["obs_norm"]["StateNorm_0"]["std"], [1.0, OBS_NORM_MIN_STD, 1.0])
+    g = jax.grad(lambda p: jnp.sum(actor.apply(p, Observation(state=states))[0]))(v)
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["obs_norm"]))
+
+
+DIAGNOSTICS = ("adv_weight_ess", "adv_weight_max", "policy_entropy", "critic_loss_rel", "batch_demo_fraction",
+               "demo_q", "demo_mc_return", "demo_q_minus_return", "demo_log_prob", "demo_action_mse",
+               "demo_fraction", "rsi_fraction")
+
+
+def test_every_diagnostic_is_logged(tmp_path):
+    c = resolve_config(TrainConfig(env="probe", algo="dmfd", num_envs=4, total_env_steps=80, chunk_env_steps=40,
+                                   num_seeds=1, demo_episodes=8, buffer_capacity=2000, eval_every=40,
+                                   eval_episodes=4, progress=False, tensorboard=False, offline_updates=20,
+                                   reward_norm=False, agent=AgentConfig(hidden_dim=32, batch_size=16,
+                                                                        obs_norm=True)))
+    env, params, demos = probe_setup(c)
+    with Logger(str(tmp_path), progress=False, tensorboard=False, console=False) as log:
+        train(c, env, params, demos, logger=log)
+    recs = [json.loads(x) for x in open(os.path.join(tmp_path, "train.jsonl"))]
+    for k in DIAGNOSTICS:
+        assert all(k in r and np.isfinite(r[k]) for r in recs), k
+    assert 0.0 < recs[-1]["adv_weight_ess"] <= 1.0
+    assert os.path.exists(os.path.join(tmp_path, "diagnostics.png"))
