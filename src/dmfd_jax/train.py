@@ -166,9 +166,11 @@ _MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes",
 #   learning rate 1e-3 - applied only where the ALGO preset sets nothing (baselines keep their settings).
 # The figures these give are in experiments/results/learning_cpu.json (experiments/learning_check.py).
 # Only fields left at None (or, for the agent and the loop sizes, at their defaults) are filled from it.
-CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, demo_noise=0.0,
-                  offline_updates=2_000, reward_norm=True, eval_every=500, chunk_env_steps=500, num_envs=10,
-                  agent=dict(hidden_dim=256, obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
+CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, eval_every=500,
+                  chunk_env_steps=500, num_envs=10, agent=dict(hidden_dim=256))
+# The learning knobs, for the paper's tasks (the probe env's tests check the paper's algorithm itself).
+CPU_LEARNING = dict(demo_noise=0.0, offline_updates=2_000, reward_norm=True,
+                    agent=dict(obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
 _CPU_CLOTH_DIAG = dict(total_env_steps_state=500, demo_episodes=20, demo_noise=0.08, offline_updates=10_000,
                        eval_every=0)
 # The rope simulates ~100x faster than the cloth on a CPU, so its CPU run can be 10x longer.
@@ -182,7 +184,9 @@ def budget_values(config: TrainConfig) -> dict:
     """The resolved budget's values for this env ({} for the paper's budget)."""
     if resolve_budget(config.budget) == "paper":
         return {}
-    return {**CPU_BUDGET, **CPU_BUDGET_PER_ENV.get(config.env, {})}
+    learning = {} if config.env in PROBE_ENVS else CPU_LEARNING
+    return {**CPU_BUDGET, **learning, **CPU_BUDGET_PER_ENV.get(config.env, {}),
+            "agent": {**CPU_BUDGET["agent"], **learning.get("agent", {})}}
 
 
 def resolve_budget(budget: str) -> str:
@@ -204,14 +208,14 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     if config.total_env_steps is None:
         fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
     for name in ("demo_episodes", "demo_noise"):
-        if getattr(config, name) is None:
+        if getattr(config, name) is None and name in b:
             fill[name] = b[name]
     # the offline phase and the reward scale come from the demos: only where the method has demos
     preset = ALGOS.get(config.algo, ALGOS["dmfd"])  # an unknown ALGO is reported by resolve_config
     uses_demos = config.use_demos if config.use_demos is not None else preset.use_demos
-    if config.reward_norm is None:
+    if config.reward_norm is None and "reward_norm" in b:
         fill["reward_norm"] = b["reward_norm"] and uses_demos
-    if config.offline_updates is None:
+    if config.offline_updates is None and "offline_updates" in b:
         fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
     defaults = TrainConfig()
     for name in ("eval_every", "chunk_env_steps", "num_envs"):

@@ -1,10 +1,10 @@
-"""Default resolutions and solver settings, with the measurements that chose them.
+"""Default resolutions and solver settings.
 
 The reference FleX scenes use a particle spacing of 0.00625 m (the diagonal tasks' cloth is
 120 x 120). Simulating that is ~9x the work of a 40 x 40 grid per pass, so the tasks run a
-coarser grid by default. The choice is justified by ``experiments/resolution_study.py``: a
-scripted diagonal fold at the default resolution must land within 1 cm (mean corner
-position error) of the same fold at the reference resolution.
+coarser grid by default. This is a speed choice, not a fidelity one: PBD's stiffness depends on the
+resolution, so the 40 x 40 cloth folds stiffer than the reference grid (``experiments/resolution_study.py``
+compares a scripted diagonal fold at both; its target, 1 cm mean corner error, is not met).
 """
 
 from __future__ import annotations

@@ -77,9 +77,8 @@ class SimConfig:
     self_friction:    friction between colliding cloth particles: their relative tangential
                       motion per substep is cancelled up to this times the penetration depth.
                       FleX uses particleFriction 1.0; 0.3 here stops an unfinished Cloth Fold from
-                      sliding open (0 let bank entry 317 fall from p_hat 0.83 to 0.0) while
-                      the diagonal expert still lays its corner flat (p_hat 0.931 unpinned,
-                      0.910 pinned at 0.3 vs 0.894 / 0.912 at 0.6, one CPU episode each)
+                      sliding open (without friction a held fold slid flat again) while the
+                      diagonal expert still lays its corner flat (chosen by one-episode CPU checks)
     self_search:      how Warp builds that list: "grid" (a uniform grid per env, O(N)) or
                       "brute" (all pairs, O(N^2)); both give the same list
     """

@@ -1,0 +1,87 @@
+"""The README's result tables, generated from the committed results JSON (experiments/results/).
+
+    python experiments/results_tables.py            # print every table
+    python experiments/results_tables.py --write    # replace the tables between their markers in README.md
+
+Each table sits in README.md between ``<!-- table:NAME -->`` and ``<!-- /table -->``;
+tests/test_readme.py checks that what is there is what this script prints, so a number in the
+README cannot drift from its file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+README = ROOT / "README.md"
+PAPER_EXPERT = {"straighten_rope": 0.829, "cloth_fold": 0.706, "cloth_fold_diag_pinned": 0.906,
+                "cloth_fold_diag": 0.927}
+
+
+def _load(name: str) -> list[dict]:
+    p = RESULTS / name
+    return json.loads(p.read_text()) if p.exists() else []
+
+
+def learning() -> str:
+    rows = ["| env | algo | budget | seeds × episodes | per-seed final p̂(H) | mean | random | expert | env steps "
+            "| wall | commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(_load("learning_cpu.json"), key=lambda r: (r["env"], r["algo"])):
+        seeds = ", ".join(f"{x:.3f}" for x in r["per_seed_final_p_hat"])
+        rows.append(f"| {r['env']} | {r['algo']} | {r['budget']} | {r['seeds']} × {r['episodes_per_seed']} | {seeds} "
+                    f"| **{r['mean']:.3f}** | {r.get('random_p_hat', float('nan')):.3f} "
+                    f"| {r.get('expert_p_hat', float('nan')):.3f} | {r['env_steps']:,} | {r['wall_s'] / 60:.1f} min "
+                    f"| {r['commit']} |")
+    return "\n".join(rows)
+
+
+def experts() -> str:
+    rows = ["| task | grid | episodes | ours p̂(H) mean ± std | paper's expert | device | commit |",
+            "|---|---|---|---|---|---|---|"]
+    for r in _load("experts.json"):
+        rows.append(f"| {r['task']} | {r['resolution']} | {r['episodes']} | {r['mean']:.3f} ± {r['std']:.3f} "
+                    f"| {PAPER_EXPERT.get(r['task'], float('nan')):.3f} | {r['device']} | {r.get('commit', '—')} |")
+    return "\n".join(rows)
+
+
+def bench_sim() -> str:
+    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | file |", "|---|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_sim_*.json")):
+        recs = json.loads(path.read_text())
+        recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
+        keys = sorted({(r["task"], r["resolution"], r["batch"]) for r in recs})
+        for task, res, b in keys:
+            rate = {r["backend"]: r["env_steps_per_s"] for r in recs
+                    if (r["task"], r["resolution"], r["batch"]) == (task, res, b)}
+            fmt = lambda k: f"{rate[k]:,.0f}" if k in rate else "—"  # noqa: E731
+            dev = recs[0]["device"]
+            rows.append(f"| {dev} | {task} | {res} | {b} | {fmt('warp')} | {fmt('jax')} | {path.name} |")
+    return "\n".join(rows)
+
+
+TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim}
+MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(\n<!-- /table -->)", re.S)
+
+
+def render_readme(text: str) -> str:
+    return MARK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + m.group(4), text)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--write", action="store_true", help="rewrite the tables in README.md")
+    a = ap.parse_args(argv)
+    if a.write:
+        README.write_text(render_readme(README.read_text()))
+        print(f"wrote the tables of {README}")
+        return
+    for name, fn in TABLES.items():
+        print(f"## {name}\n{fn()}\n")
+
+
+if __name__ == "__main__":
+    main()
