@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 ARGS   ?=
 
-.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render bench-scaling sweep \
+.PHONY: setup test test-fast lint bench-sim experts train eval bench-train bench-render bench-scaling bench-gym sweep \
 	ablations table
 
 $(STAMP): pyproject.toml
@@ -64,6 +64,10 @@ bench-train: $(STAMP)
 
 bench-render: $(STAMP)
 	$(BIN)/python experiments/bench_render.py $(ARGS)
+
+# Env-steps/s of the Gymnasium vector env (NumPy out) beside the functional env's jitted step.
+bench-gym: $(STAMP)
+	$(BIN)/python experiments/bench_gym.py $(ARGS)
 
 # Seed throughput for 1..N devices (seeds sharded over a mesh); JSON to experiments/results/.
 # CPU check of the mechanics only: make bench-scaling ARGS="--host-devices 4"
