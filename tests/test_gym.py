@@ -265,3 +265,17 @@ def test_single_env_episode_end(cache):
         env.step(np.zeros(8, np.float32))
     env.reset()
     env.step(np.zeros(8, np.float32))
+
+
+def test_torch_output(cache):
+    """DLPack to PyTorch (skipped where torch is absent, as in CI): same values as NumPy out."""
+    torch = pytest.importorskip("torch")
+    tvec, nvec = (make_vec("straighten_rope", 2, cache, output=o) for o in ("torch", "numpy"))
+    o_t, info_t = tvec.reset(seed=2)
+    o_n, _ = nvec.reset(seed=2)
+    assert isinstance(o_t, torch.Tensor) and isinstance(info_t["performance"], torch.Tensor)
+    np.testing.assert_array_equal(o_t.numpy(), o_n)
+    a = np.random.default_rng(0).uniform(-1, 1, (2, 8)).astype(np.float32)
+    out_t, out_n = tvec.step(torch.from_numpy(a)), nvec.step(a)
+    for x, y in zip(out_t[:4], out_n[:4], strict=True):
+        np.testing.assert_array_equal(x.numpy(), y)
