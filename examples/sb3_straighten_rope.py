@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -111,7 +114,10 @@ def main() -> None:
     trained = final_phat(eval_env, lambda o: model.predict(o, deterministic=True)[0], args.eval_episodes, 100)
     random = final_phat(eval_env, lambda o: rng.uniform(-1, 1, (args.num_envs, 8)).astype(np.float32),
                         args.eval_episodes, 100)
-    result = {"env": "straighten_rope", "obs_mode": "state", "algo": "sb3_sac", "env_steps": args.steps,
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+    result = {"commit": commit, "command": "python " + shlex.join(sys.argv), "env": "straighten_rope",
+              "obs_mode": "state", "algo": "sb3_sac", "env_steps": args.steps,
               "num_envs": args.num_envs, "seed": args.seed, "train_seconds": round(train_s, 1),
               "eval_episodes": args.eval_episodes, "trained_phat_mean": float(np.mean(trained)),
               "trained_phat_std": float(np.std(trained)), "random_phat_mean": float(np.mean(random)),
