@@ -114,7 +114,8 @@ def bench_vector(vec, actions, min_time, repeats):
 
     def block(n):
         for i in range(n):
-            outs.append(vec.step(actions[i % len(actions)]))  # NumPy out: already on the host
+            outs.append(vec.step(actions[i % len(actions)]))
+        jax.block_until_ready(vec._core.state)  # NumPy out is on the host already; device outputs may not be
         outs.clear()
 
     return timed(block, 1, vec.num_envs, min_time, repeats)
@@ -126,18 +127,21 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", nargs="+", type=int, default=None,
                     help="batch sizes for the rope (default 64 1024); the cloth tasks use --cloth-batches")
     ap.add_argument("--cloth-batches", nargs="+", type=int, default=[64])
-    ap.add_argument("--modes", nargs="+", default=["functional", "gym_vector"], choices=["functional", "gym_vector"])
+    ap.add_argument("--modes", nargs="+", default=["functional", "gym_vector"],
+                    choices=["functional", "gym_vector", "gym_vector_jax", "gym_vector_torch"],
+                    help="gym_vector: NumPy in and out; _jax: JAX arrays in and out; _torch: PyTorch tensors (DLPack)")
     ap.add_argument("--min-time", type=float, default=3.0, help="seconds per timed block")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bank-size", type=int, default=None, help="default: the spec's")
     ap.add_argument("--out", type=str, default=None)
+    ap.add_argument("--commit", type=str, default=None, help="commit measured (default: git rev-parse of this tree)")
     args = ap.parse_args(argv)
 
     dev = device_name()
     out = Path(args.out) if args.out else ROOT / "experiments" / "results" / f"bench_gym_{dev}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     command = "python " + shlex.join(["experiments/bench_gym.py", *(sys.argv[1:] if argv is None else argv)])
-    stamp = {"commit": commit(), "command": command,
+    stamp = {"commit": args.commit or commit(), "command": command,
              "device": dev, "jax": jax.__version__, "python": platform.python_version(),
              "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     records = []
@@ -158,6 +162,16 @@ def main(argv=None) -> int:
                 results += [("functional_scan", r_scan, n_scan), ("functional_step", r_step, n_step)]
             if "gym_vector" in args.modes:
                 results.append(("gym_vector", *bench_vector(vec, actions, args.min_time, args.repeats)))
+            for output in ("jax", "torch"):
+                if f"gym_vector_{output}" in args.modes:
+                    v = dgym.make_vec(task, batch, bank_size=args.bank_size, output=output)
+                    acts = [jnp.asarray(a) for a in actions]
+                    if output == "torch":
+                        import torch
+
+                        acts = [torch.from_dlpack(a) for a in acts]
+                    results.append((f"gym_vector_{output}", *bench_vector(v, acts, args.min_time, args.repeats)))
+                    v.close()
             for mode, rate, steps in results:
                 rec = {"task": task, "batch": batch, "mode": mode, "env_steps_per_s": round(rate, 1),
                        "steps_per_block": steps, "repeats": args.repeats, "horizon": env.horizon,
