@@ -274,8 +274,8 @@ def test_torch_output(cache):
     o_t, info_t = tvec.reset(seed=2)
     o_n, _ = nvec.reset(seed=2)
     assert isinstance(o_t, torch.Tensor) and isinstance(info_t["performance"], torch.Tensor)
-    np.testing.assert_array_equal(o_t.numpy(), o_n)
+    np.testing.assert_array_equal(o_t.cpu().numpy(), o_n)
     a = np.random.default_rng(0).uniform(-1, 1, (2, 8)).astype(np.float32)
-    out_t, out_n = tvec.step(torch.from_numpy(a)), nvec.step(a)
+    out_t, out_n = tvec.step(torch.from_numpy(a)), nvec.step(a)  # a CPU tensor, whatever the env's device
     for x, y in zip(out_t[:4], out_n[:4], strict=True):
-        np.testing.assert_array_equal(x.numpy(), y)
+        np.testing.assert_array_equal(x.cpu().numpy(), y)

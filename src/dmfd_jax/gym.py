@@ -147,14 +147,15 @@ def check_seed(seed) -> int | None:
     return int(seed)
 
 
-def check_action(action, shape: tuple[int, ...]):
-    """A float32 JAX array of ``shape`` from NumPy / JAX / DLPack / nested-list input, or one
-    ``TypeError`` / ``ValueError`` naming ``action``. NaN and out-of-range values are left to the
-    simulator's sanitising."""
-    if isinstance(action, jax.Array):
-        a = action
-    elif hasattr(action, "__dlpack__") and not isinstance(action, np.ndarray):
-        a = jnp.from_dlpack(action)  # e.g. a PyTorch tensor: zero-copy on its device
+def check_action(action, shape: tuple[int, ...], device=None):
+    """A float32 JAX array of ``shape`` (on ``device`` if given) from NumPy / JAX / DLPack /
+    nested-list input, or one ``TypeError`` / ``ValueError`` naming ``action``. NaN and out-of-range
+    values are left to the simulator's sanitising."""
+    if isinstance(action, jax.Array) or (hasattr(action, "__dlpack__") and not isinstance(action, np.ndarray)):
+        # a JAX array, or e.g. a PyTorch tensor (zero-copy on its device); moved if on another device
+        a = action if isinstance(action, jax.Array) else jnp.from_dlpack(action)
+        if device is not None and a.devices() != {device}:
+            a = jax.device_put(a, device)
     else:
         try:
             a = np.asarray(action)
@@ -222,6 +223,8 @@ class _Core:
         env_obs = "state" if obs_mode == "state" else "image"
         self.env, params = dmfd_env.make(name, num_envs=int(num_envs), obs_mode=env_obs, **make_kwargs)
         self.params = params if self.device is None else jax.device_put(params, self.device)
+        # where the envs live: device-array actions from elsewhere (a CPU tensor, say) are moved here
+        self.home = next(iter(jax.tree.leaves(self.params)[0].devices()))
         self.obs_mode = obs_mode
         self.render_size = int(render_size)
         self.single_observation_space = _observation_space(self.env, obs_mode)
@@ -348,7 +351,7 @@ class DmfdVectorEnv(gymnasium.vector.VectorEnv):
         core = self._core
         if core.state is None:
             raise RuntimeError("step() before reset(): call reset() first")
-        a = check_action(actions, (self.num_envs, core.env.action_dim))
+        a = check_action(actions, (self.num_envs, core.env.action_dim), core.home)
         core.key, core.state, core.ts, self._autoreset = _advance(core.env, core.key, core.state, a, self._autoreset,
                                                                   core.params)
         ts = core.ts
@@ -432,7 +435,7 @@ class DmfdEnv(gymnasium.Env):
             raise RuntimeError("step() before reset(): call reset() first")
         if self._done:
             raise RuntimeError("step() after the episode ended (terminated or truncated): call reset() first")
-        a = check_action(action, (core.env.action_dim,))
+        a = check_action(action, (core.env.action_dim,), core.home)
         core.key, k = jax.random.split(core.key)
         core.state, core.ts = core.env.step(k, core.state, a[None], core.params)
         obs, info = self._obs_info()
