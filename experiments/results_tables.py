@@ -63,12 +63,26 @@ def bench_sim() -> str:
     return "\n".join(rows)
 
 
-TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim}
-MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(\n<!-- /table -->)", re.S)
+def bench_gym() -> str:
+    rows = ["| device | task | B | functional (lax.scan) | functional (jitted step) | Gymnasium vector env | commit |",
+            "|---|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_gym_*.json")):
+        recs = json.loads(path.read_text())
+        for task, b in sorted({(r["task"], r["batch"]) for r in recs}):
+            rate = {r["mode"]: r for r in recs if (r["task"], r["batch"]) == (task, b)}
+            fmt = lambda k: f"{rate[k]['env_steps_per_s']:,.0f}" if k in rate else "—"  # noqa: E731
+            any_rec = next(iter(rate.values()))
+            rows.append(f"| {any_rec['device']} | {task} | {b} | {fmt('functional_scan')} | {fmt('functional_step')} "
+                        f"| {fmt('gym_vector')} | {any_rec['commit']} |")
+    return "\n".join(rows)
+
+
+TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim, "bench_gym": bench_gym}
+MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 
 
 def render_readme(text: str) -> str:
-    return MARK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + m.group(4), text)
+    return MARK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + "\n" + m.group(4), text)
 
 
 def main(argv=None) -> None:
