@@ -27,14 +27,30 @@ def main(config: TrainConfig) -> dict:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
 
+    from dmfd_jax import checkpoint as ckpt_lib
     from dmfd_jax.checkpoint import Checkpointer, CheckpointError
     from dmfd_jax.logging import Logger
-    from dmfd_jax.train import train
+    from dmfd_jax.train import check_resume, train
 
+    # Checks first: a failed start leaves the run folder as it was (nothing above wrote to it).
+    ckpt_dir = os.path.join(config.run_dir, "checkpoints")
+    try:
+        plan = check_resume(config, ckpt_dir)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if config.resume:
+        ckpt_lib.discard(ckpt_dir, plan.incomplete)  # saves a kill interrupted
+    else:
+        moved = ckpt_lib.move_aside(ckpt_dir)  # a fresh run must not mix its steps with old ones
+        if moved:
+            plan.notes.append(f"--no-resume: the old checkpoints were moved to {moved}")
+    for note in plan.notes:
+        print(note, flush=True)
     os.makedirs(config.run_dir, exist_ok=True)
     with open(os.path.join(config.run_dir, "config.json"), "w") as f:
         json.dump(config_to_dict(config), f, indent=2)
-    ckpt = Checkpointer(os.path.join(config.run_dir, "checkpoints"), max_to_keep=config.keep_checkpoints)
+    ckpt = Checkpointer(ckpt_dir, max_to_keep=config.keep_checkpoints)
     with Logger(config.run_dir, progress=config.progress, tensorboard=config.tensorboard) as logger:
         try:
             result = train(config, env, params, demos, eval_env=eval_env, logger=logger, checkpointer=ckpt)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import orbax.checkpoint as ocp
@@ -100,25 +100,7 @@ class Checkpointer:
 
     def verify(self, step: int) -> None:
         """Raise :class:`CheckpointError` if the files of checkpoint ``step`` differ from its manifest."""
-        root = self.step_dir(step)
-        mpath = os.path.join(root, MANIFEST)
-        if not os.path.isfile(mpath):
-            raise CheckpointError(f"checkpoint {root} is incomplete: no {MANIFEST} (the save was interrupted?)")
-        try:
-            with open(mpath) as f:
-                manifest = json.load(f)
-        except (OSError, ValueError) as err:
-            raise CheckpointError(f"checkpoint {root} is corrupted: unreadable {MANIFEST} ({err})") from err
-        for rel, meta in manifest["files"].items():
-            p = os.path.join(root, rel)
-            if not os.path.isfile(p):
-                raise CheckpointError(f"checkpoint {root} is incomplete: missing file {rel}")
-            size = os.path.getsize(p)
-            if size != meta["size"]:
-                raise CheckpointError(f"checkpoint {root} is truncated or corrupted: {rel} has {size} bytes, "
-                                      f"expected {meta['size']}")
-            if meta["sha256"] is not None and _sha256(p) != meta["sha256"]:
-                raise CheckpointError(f"checkpoint {root} is corrupted: checksum mismatch in {rel}")
+        verify_dir(self.step_dir(step))
 
     def _resolve_step(self, step: int | None) -> int:
         step = self.latest_step() if step is None else int(step)
@@ -181,6 +163,115 @@ class Checkpointer:
 
     def close(self) -> None:
         self._mngr.close()
+
+
+def verify_dir(root: str) -> None:
+    """Raise :class:`CheckpointError` if the files of the checkpoint folder ``root`` differ from
+    its manifest (read-only)."""
+    mpath = os.path.join(root, MANIFEST)
+    if not os.path.isfile(mpath):
+        raise CheckpointError(f"checkpoint {root} is incomplete: no {MANIFEST} (the save was interrupted?)")
+    try:
+        with open(mpath) as f:
+            manifest = json.load(f)
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {root} is corrupted: unreadable {MANIFEST} ({err})") from err
+    for rel, meta in manifest["files"].items():
+        p = os.path.join(root, rel)
+        if not os.path.isfile(p):
+            raise CheckpointError(f"checkpoint {root} is incomplete: missing file {rel}")
+        size = os.path.getsize(p)
+        if size != meta["size"]:
+            raise CheckpointError(f"checkpoint {root} is truncated or corrupted: {rel} has {size} bytes, "
+                                  f"expected {meta['size']}")
+        if meta["sha256"] is not None and _sha256(p) != meta["sha256"]:
+            raise CheckpointError(f"checkpoint {root} is corrupted: checksum mismatch in {rel}")
+
+
+def step_dirs(directory: str) -> list[int]:
+    """The steps of the checkpoint folders in ``directory``, oldest first (Orbax's unfinished
+    ``<step>.orbax-checkpoint-tmp-*`` folders are not steps)."""
+    if not os.path.isdir(directory):
+        return []
+    return sorted(int(n) for n in os.listdir(directory) if n.isdigit() and os.path.isdir(os.path.join(directory, n)))
+
+
+def read_saved_config(root: str) -> dict:
+    """The training config saved in checkpoint folder ``root`` (Orbax's JsonSave file)."""
+    try:
+        with open(os.path.join(root, "config", "metadata")) as f:
+            return json.load(f)
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {root} is corrupted: unreadable config ({err})") from err
+
+
+class ResumePlan(NamedTuple):
+    step: int | None          # the checkpoint to resume from (None: nothing to resume)
+    incomplete: list[int]     # newer checkpoints whose save was interrupted (no manifest): to discard
+    notes: list[str]          # what the user is told
+
+
+def plan_resume(directory: str, config: dict, ignore: tuple[str, ...] = ()) -> ResumePlan:
+    """Check the checkpoints of ``directory`` against ``config`` WITHOUT changing anything (no Orbax
+    manager is made: making one creates and tidies folders). The newest checkpoint with a manifest
+    must verify and match the config; newer ones without a manifest are saves a kill interrupted
+    (the manifest is written last): they are skipped. Raises :class:`CheckpointError` in one line
+    naming the problem, the older valid checkpoint if there is one, and the way out."""
+    steps = step_dirs(directory)
+    incomplete, notes = [], []
+    for step in reversed(steps):
+        root = os.path.join(directory, str(step))
+        if not os.path.isfile(os.path.join(root, MANIFEST)):
+            incomplete.append(step)
+            continue
+        try:
+            verify_dir(root)
+            saved = read_saved_config(root)
+        except CheckpointError as err:
+            older = [s for s in steps if s < step and _valid(os.path.join(directory, str(s)))]
+            way = (f"the checkpoint at step {older[-1]} is valid: delete {root} to resume from it, "
+                   if older else "no older checkpoint is valid: ")
+            raise CheckpointError(f"{err}; {way}or pass --no-resume to start afresh "
+                                  "(the old checkpoints are moved aside, not deleted)") from None
+        diff = _config_diff(_json_roundtrip(config), saved, ignore)
+        if diff:
+            raise CheckpointError(f"checkpoint {root} was saved with another config ({'; '.join(diff)}); "
+                                  "use another run_dir, or --no-resume to start afresh")
+        if incomplete:
+            notes.append(f"checkpoint(s) at step {', '.join(map(str, sorted(incomplete)))} in {directory} were "
+                         f"not completed (interrupted while saving): resuming from step {step}")
+        return ResumePlan(step, sorted(incomplete), notes)
+    if incomplete:
+        notes.append(f"no complete checkpoint in {directory} (interrupted while saving the first): starting afresh")
+    return ResumePlan(None, sorted(incomplete), notes)
+
+
+def _valid(root: str) -> bool:
+    try:
+        verify_dir(root)
+        return True
+    except CheckpointError:
+        return False
+
+
+def discard(directory: str, steps: list[int]) -> None:
+    """Delete the checkpoint folders of ``steps`` (the interrupted saves :func:`plan_resume` found)."""
+    import shutil
+
+    for step in steps:
+        shutil.rmtree(os.path.join(directory, str(step)))
+
+
+def move_aside(directory: str) -> str | None:
+    """Rename a checkpoint folder that holds checkpoints to ``<directory>.old<k>`` (a fresh run
+    would otherwise mix its steps with them); returns the new name."""
+    if not step_dirs(directory):
+        return None
+    k = 1
+    while os.path.exists(f"{directory}.old{k}"):
+        k += 1
+    os.rename(directory, f"{directory}.old{k}")
+    return f"{directory}.old{k}"
 
 
 def _abstract(x, sharding: Any = None):

@@ -253,8 +253,53 @@ def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
                                f"{w['dtype']}{w['shape']}")
         if verify and _sha256(v) != w["sha256"]:
             raise DatasetError(f"{npz}: array {k} is corrupted (sha256 mismatch)")
+    check_arrays(arrays, manifest, str(npz))
     meta = {k: v for k, v in manifest.items() if k not in ("arrays", "npz_bytes")}
     return Dataset(arrays=arrays, meta=meta)
+
+
+# (leading axes after J: "T" horizon, "T+1" observations, "" none; dtype; value check)
+_LAYOUT = {
+    "obs": ("T+1", "float32", "finite"), "images": ("T+1", "uint8", None), "actions": ("T", "float32", "unit"),
+    "rewards": ("T", "float32", "finite"), "terminated": ("T", "bool", None), "truncated": ("T", "bool", None),
+    "performance": ("T", "float32", "finite"), "normalized_perf": ("T", "float32", "finite"),
+    "particle_q": ("T", "float32", "finite"), "particle_qd": ("T", "float32", "finite"),
+    "picker_q": ("T", "float32", "finite"), "held": ("T", "int32", None), "inv_mass": ("", "float32", "finite"),
+}
+REQUIRED = tuple(k for k in _LAYOUT if k != "images")
+
+
+def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> None:
+    """Every array's episode (and time) axis against the manifest's ``episodes`` / ``horizon``,
+    its dtype, and its values (actions in [-1, 1], finite floats): one-line DatasetError naming
+    ``source`` and the array. A generated dataset always passes; this catches edited files, whose
+    sha256 and manifest may have been rewritten to match."""
+    missing = [k for k in REQUIRED if k not in arrays]
+    if missing:
+        raise DatasetError(f"{source}: array {missing[0]} is missing (a dataset holds {', '.join(REQUIRED)})")
+    j, t = manifest.get("episodes"), manifest.get("horizon")
+    if not isinstance(j, int) or not isinstance(t, int) or j < 1 or t < 1:
+        raise DatasetError(f"{source}: the manifest's episodes ({j!r}) and horizon ({t!r}) must be integers >= 1")
+    for k, v in arrays.items():
+        axes, dtype, values = _LAYOUT.get(k, ("", None, None))  # model.<field>: [J, ...]
+        want = (j,) + {"T": (t,), "T+1": (t + 1,), "": ()}[axes]
+        if v.shape[:len(want)] != want:
+            raise DatasetError(f"{source}: array {k} has leading shape {v.shape[:len(want)]}, expected {want} "
+                               f"(episodes {j}, horizon {t} in the manifest): the arrays do not belong together")
+        if dtype is not None and str(v.dtype) != dtype:
+            raise DatasetError(f"{source}: array {k} is {v.dtype}, expected {dtype}")
+        if values is not None and not np.all(np.isfinite(v)):
+            raise DatasetError(f"{source}: array {k} holds {int(np.sum(~np.isfinite(v)))} non-finite values")
+        if values == "unit" and v.size and float(np.max(np.abs(v))) > 1.0:
+            raise DatasetError(f"{source}: array {k} has values up to {float(np.max(np.abs(v))):.4g} in magnitude; "
+                               "actions must be in [-1, 1]")
+    n = arrays["particle_q"].shape[2] if arrays["particle_q"].ndim > 2 else -1
+    for k, have in (("particle_qd", arrays["particle_qd"].shape[2:3]), ("inv_mass", arrays["inv_mass"].shape[1:2])):
+        if have != (n,):
+            raise DatasetError(f"{source}: array {k} is for {have} particles, particle_q for {n}")
+    held = arrays["held"]
+    if held.size and (held.min() < -1 or held.max() >= n):
+        raise DatasetError(f"{source}: array held has particle indices outside -1..{n - 1}")
 
 
 # ------------------------------------------------------------------------------------------
@@ -286,5 +331,5 @@ def with_demos(params: EnvParams, data: Dataset, max_episodes: int | None = None
     return params.replace(demos=rsi_demos(data, max_episodes))
 
 
-__all__ = ["FORMAT_VERSION", "Dataset", "DatasetError", "env_hash", "generate", "load", "rsi_demos", "save",
-           "summary", "with_demos"]
+__all__ = ["FORMAT_VERSION", "Dataset", "DatasetError", "check_arrays", "env_hash", "generate", "load", "rsi_demos",
+           "save", "summary", "with_demos"]

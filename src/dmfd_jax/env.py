@@ -68,6 +68,12 @@ class Env(Protocol):
 
 _REGISTRY: dict[str, Any] = {}
 _ALIASES: dict[str, str] = {}
+_PROBLEM: list[str] = []  # why built-in environments are missing (e.g. DMFD_ENVS names no folder)
+
+
+def set_problem(message: str) -> None:
+    """Record why environments could not be registered; ``make`` of an unknown name says it."""
+    _PROBLEM[:] = [message]
 
 
 def register(name: str, factory, aliases: tuple[str, ...] = ()) -> None:
@@ -87,6 +93,8 @@ def make(name: str, **kwargs):
     _load_builtin()
     key = _ALIASES.get(name, name)
     if key not in _REGISTRY:
+        if _PROBLEM:
+            raise ValueError(_PROBLEM[0])
         valid = ", ".join(sorted(set(_REGISTRY) | set(_ALIASES)))
         raise ValueError(f"unknown environment {name!r}; valid names: {valid}")
     return _REGISTRY[key](**kwargs)

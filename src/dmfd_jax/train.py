@@ -188,6 +188,8 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
     """Validate names and fill every ``None`` from the budget, the ALGO preset and the observation
     mode. Raises ValueError with one line on a bad setting (before anything is compiled)."""
     config = apply_budget(config)
+    if config.num_seeds < 1:  # before the device count is resolved from it
+        raise ValueError(f"num_seeds must be > 0, got {config.num_seeds}")
     if config.algo not in ALGOS:
         raise ValueError(f"unknown ALGO {config.algo!r}; valid: {', '.join(ALGOS)}")
     if config.obs_mode not in ("state", "image"):
@@ -307,17 +309,44 @@ def evaluate_policy(env, params, policy, key) -> dict:
     return {"normalized_performance": ts.info["normalized_performance"], "return": ret}
 
 
-def check_demos(demos: Transition, env) -> None:
-    """Shape checks of a demo set against the env (one-line ValueError)."""
+def check_demos(demos: Transition, env, source: str = "demos") -> None:
+    """A demo set against the env: every array's leading length against the others, shapes, dtypes
+    (images uint8) and values (actions in [-1, 1], finite observations and rewards). One-line
+    ValueError naming ``source`` (the file) and the array."""
     if demos is None:
         return
-    if demos.action.ndim != 2 or demos.action.shape[1] != env.action_dim:
-        raise ValueError(f"demos: action shape {demos.action.shape} does not match action_dim {env.action_dim}")
-    if demos.obs.state.shape[1:] != (env.state_dim,):
-        raise ValueError(f"demos: state shape {demos.obs.state.shape[1:]} does not match state_dim {env.state_dim}")
     if (env.obs_mode == "image") != (demos.obs.image is not None):
-        raise ValueError(f"demos: image observations {'missing' if env.obs_mode == 'image' else 'present'} "
+        raise ValueError(f"{source}: image observations {'missing' if env.obs_mode == 'image' else 'present'} "
                          f"for obs_mode {env.obs_mode!r}")
+    fields = {"action": demos.action, "reward": demos.reward, "obs.state": demos.obs.state,
+              "next_obs.state": demos.next_obs.state, "terminated": demos.terminated, "truncated": demos.truncated,
+              "is_demo": demos.is_demo, "obs.image": demos.obs.image, "next_obs.image": demos.next_obs.image}
+    fields = {k: np.asarray(v) for k, v in fields.items() if v is not None}
+    n = fields["action"].shape[0] if fields["action"].ndim else -1
+    for k, v in fields.items():
+        if v.ndim == 0 or v.shape[0] != n:
+            raise ValueError(f"{source}: array {k} has {v.shape[0] if v.ndim else 'no'} rows, action has {n}: "
+                             "the arrays do not belong together")
+    want = {"action": (env.action_dim,), "obs.state": (env.state_dim,), "next_obs.state": (env.state_dim,),
+            "reward": (), "terminated": (), "truncated": ()}
+    if env.obs_mode == "image":
+        shape = getattr(env, "image_shape", None) or fields["obs.image"].shape[1:]
+        want.update({"obs.image": tuple(shape), "next_obs.image": tuple(shape)})
+    for k, shape in want.items():
+        if fields[k].shape[1:] != shape:
+            raise ValueError(f"{source}: array {k} has rows of shape {fields[k].shape[1:]}, the env needs {shape}")
+    for k in ("obs.image", "next_obs.image"):
+        if k in fields and fields[k].dtype != np.uint8:
+            raise ValueError(f"{source}: array {k} is {fields[k].dtype}, images must be uint8")
+    for k in ("action", "reward", "obs.state", "next_obs.state"):
+        if not np.issubdtype(fields[k].dtype, np.floating):
+            raise ValueError(f"{source}: array {k} is {fields[k].dtype}, expected floating point")
+        bad = int(np.sum(~np.isfinite(fields[k])))
+        if bad:
+            raise ValueError(f"{source}: array {k} holds {bad} non-finite values")
+    if fields["action"].size and float(np.max(np.abs(fields["action"]))) > 1.0:
+        raise ValueError(f"{source}: array action has values up to {float(np.max(np.abs(fields['action']))):.4g} "
+                         "in magnitude; actions must be in [-1, 1]")
 
 
 def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_env=None, check: bool = True
@@ -543,17 +572,35 @@ def _shape_of(x) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(np.shape(x), x.dtype)
 
 
-def _check_resume_devices(checkpointer, c: TrainConfig) -> None:
-    """One-line CheckpointError when the latest checkpoint split the seeds over another device count
+def _check_resume_devices(saved_cfg: dict, directory: str, c: TrainConfig) -> None:
+    """One-line CheckpointError when the checkpoint split the seeds over another device count
     (see RESUMABLE_FIELDS: the split changes per-seed results in the last bits)."""
     from .checkpoint import CheckpointError
 
-    saved = checkpointer.read_config().get("num_devices") or 1  # saved before sharding existed: one device
+    saved = saved_cfg.get("num_devices") or 1  # saved before sharding existed: one device
     if saved != c.num_devices:
-        raise CheckpointError(f"checkpoint in {checkpointer.directory} split the {c.num_seeds} seeds over {saved} "
+        raise CheckpointError(f"checkpoint in {directory} split the {c.num_seeds} seeds over {saved} "
                               f"device(s), this run over {c.num_devices}: a resume keeps the split (it changes "
                               f"results in the last bits); set num_devices={saved}, or use another run_dir or "
                               "--no-resume")
+
+
+def check_resume(config: TrainConfig, directory: str):
+    """What a run of ``config`` would resume from in the checkpoint folder ``directory``, checked
+    before anything is written (:func:`dmfd_jax.checkpoint.plan_resume`: the newest complete
+    checkpoint verifies and matches the config and device count); one-line CheckpointError
+    otherwise. ``config.resume`` off: nothing to check."""
+    from .checkpoint import ResumePlan, plan_resume, read_saved_config
+
+    if not config.resume:
+        return ResumePlan(None, [], [])
+    c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
+    plan = plan_resume(directory, config_to_dict(c), ignore=RESUMABLE_FIELDS + ("num_devices",))
+    if plan.step is not None:
+        import os
+
+        _check_resume_devices(read_saved_config(os.path.join(directory, str(plan.step))), directory, c)
+    return plan
 
 
 def _crossed(prev_steps: int, steps: int, every: int) -> bool:
@@ -579,7 +626,7 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
     start_chunk = 0
     runner = None
     if checkpointer is not None and c.resume and checkpointer.latest_step() is not None:
-        _check_resume_devices(checkpointer, c)
+        _check_resume_devices(checkpointer.read_config(), checkpointer.directory, c)
         target = jax.eval_shape(init_v, keys, params, jax.tree.map(_shape_of, demos_arg))
         runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c), sharding=seed_sharding(mesh),
                                                        ignore=RESUMABLE_FIELDS + ("num_devices",))
@@ -639,11 +686,28 @@ def save_demos(path: str, demos: Transition) -> None:
     np.savez(path, **{k: np.asarray(v) for k, v in arrays.items()})
 
 
+DEMO_KEYS = ("obs_state", "action", "reward", "next_obs_state", "terminated", "truncated")
+
+
 def load_demos(path: str) -> Transition:
+    """Read :func:`save_demos`' .npz (no pickle); one-line ValueError for a missing, unreadable or
+    incomplete file (:func:`check_demos` then checks its contents against the env)."""
+    import zipfile
+
     from .env import Observation
 
-    with np.load(path) as f:
-        d = {k: f[k] for k in f.files}
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            d = {k: f[k] for k in f.files}
+    except FileNotFoundError:
+        raise ValueError(f"demos_path {path}: file not found") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
+        raise ValueError(f"demos_path {path}: unreadable ({type(err).__name__}: {err})") from None
+    missing = [k for k in DEMO_KEYS if k not in d]
+    if missing:
+        raise ValueError(f"demos_path {path}: array {missing[0]} is missing (holds {', '.join(sorted(d))})")
+    if ("obs_image" in d) != ("next_obs_image" in d):
+        raise ValueError(f"demos_path {path}: array {'next_obs_image' if 'obs_image' in d else 'obs_image'} is missing")
     n = d["action"].shape[0]
     nxt = Observation(state=d["next_obs_state"], image=d.get("next_obs_image"))
     return Transition(obs=Observation(state=d["obs_state"], image=d.get("obs_image")), action=d["action"],
@@ -656,6 +720,8 @@ def load_demos(path: str) -> Transition:
 def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None):
     """``(env, params)`` by name: the probe envs here, everything else through
     :func:`dmfd_jax.env.make`. One-line ValueError for an unknown name or an unsupported obs_mode."""
+    if horizon is not None and horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
     if name in PROBE_ENVS:
         from .agents.probe_env import make_probe
 
@@ -701,7 +767,7 @@ def get_demos(config: TrainConfig, env, params, key=None):
         else:
             demo_env = dataclasses.replace(env, num_envs=min(max(config.demo_episodes, 1), 256))
             demos = jax.device_get(collect_demos(demo_env, params, key, max(config.demo_episodes, 1)))
-        check_demos(demos, env)
+        check_demos(demos, env, config.demos_path or "generated demos")
         return repeat_demos(demos, config.demo_copies), rsi_bank_from_demos(env, demos)
     from . import demos as demos_lib
 
@@ -710,7 +776,7 @@ def get_demos(config: TrainConfig, env, params, key=None):
     else:
         data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1))
     demos = transitions_from_dataset(data)
-    check_demos(demos, env)
+    check_demos(demos, env, config.demos_path or "generated demos")
     return repeat_demos(demos, config.demo_copies), demos_lib.with_demos(params, data, env=env)
 
 

@@ -5,7 +5,7 @@
     state = step(model, state, action, CLOTH_CONFIG)   # one env step (8 simulator steps)
 
 ``action`` is [E, P, 4] = (dx, dy, dz, pick) per picker in [-1, 1]; it is sanitised here
-(NaN -> 0, clipped) so bad values never reach the state. ``backend`` picks the Warp kernels
+(NaN -> 0, +-inf -> +-1, clipped) so bad values never reach the state. ``backend`` picks the Warp kernels
 ("warp", default) or their pure-JAX twin ("jax"); both are jit-compatible.
 """
 
@@ -24,9 +24,9 @@ BACKENDS = ("warp", "jax")
 
 
 def sanitize_action(action) -> jnp.ndarray:
-    """NaN/inf -> 0 (a NaN must never reach the state), then clip to [-1, 1]."""
+    """NaN -> 0 (a NaN must never reach the state), +-inf -> +-1 (as +-1e6 clips), then clip to [-1, 1]."""
     a = jnp.asarray(action, jnp.float32)
-    a = jnp.where(jnp.isfinite(a), a, 0.0)
+    a = jnp.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0)
     return jnp.clip(a, -1.0, 1.0)
 
 

@@ -30,9 +30,33 @@ def effective_inv_mass(inv_mass, held):
     return jnp.where(is_held, 0.0, inv_mass)
 
 
+def push_out_of_boxes(model: Model, p, prev, r):
+    """Mirror of ``push_out_of_boxes``: points p [E, K, 3] of radius r [E, 1] pushed out of each
+    box in turn through the face entered from ``prev`` [E, K, 3] (the nearest if prev was inside)."""
+    for b in range(model.box_center.shape[1]):
+        c = model.box_center[:, b][:, None, :]
+        h = model.box_half[:, b][:, None, :] + r[..., None]
+        loc = p - c
+        depth = h - jnp.abs(loc)
+        inside = jnp.all(depth > 0.0, axis=-1)
+        dx, dy, dz = depth[..., 0], depth[..., 1], depth[..., 2]
+        near = jnp.where((dx <= dy) & (dx <= dz), 0, jnp.where(dy <= dz, 1, 2))
+        ploc = prev - c
+        out = jnp.abs(ploc) - h
+        den = out + depth
+        t = jnp.where(out >= 0.0, out / jnp.where(den > 0.0, den, 1.0), -1.0)
+        entered = jnp.any(out >= 0.0, axis=-1)
+        ax = jnp.where(entered, jnp.argmax(t, axis=-1), near)
+        side = jnp.take_along_axis(jnp.where(entered[..., None], ploc, loc), ax[..., None], axis=-1)
+        sgn = jnp.where(side >= 0.0, 1.0, -1.0)
+        pushed = jnp.where(jnp.arange(3) == ax[..., None], c + sgn * h, p)
+        p = jnp.where(inside[..., None], pushed, p)
+    return p
+
+
 def picker_step(model: Model, q, picker_q, held, action, inv_mass, cfg: SimConfig):
-    """Mirror of ``picker_kernel``: release, move, grasp (never a pinned particle), carry (not
-    below the floor); pickers in index order."""
+    """Mirror of ``picker_kernel``: release, move (then out of the boxes), grasp (never a pinned
+    particle), carry (out of the boxes, not below the floor); pickers in index order."""
     n = q.shape[1]
     idx = jnp.arange(n)[None, :]
     for p in range(picker_q.shape[1]):
@@ -40,6 +64,7 @@ def picker_step(model: Model, q, picker_q, held, action, inv_mass, cfg: SimConfi
         pick = a[:, 3] > 0.0
         old = picker_q[:, p]
         new = jnp.clip(old + a[:, :3] * cfg.picker_speed, model.picker_low, model.picker_high)
+        new = push_out_of_boxes(model, new[:, None, :], old[:, None, :], model.contact_radius[:, None])[:, 0]
         h = jnp.where(pick, held[:, p], -1)
         taken = jnp.zeros(q.shape[:2], bool)
         for o in range(picker_q.shape[1]):
@@ -53,7 +78,7 @@ def picker_step(model: Model, q, picker_q, held, action, inv_mass, cfg: SimConfi
         h = jnp.where(pick & (h < 0) & found, j, h)
         delta = new - old
         onehot = (idx == h[:, None]) & (h[:, None] >= 0)
-        moved = q + delta[:, None, :]
+        moved = push_out_of_boxes(model, q + delta[:, None, :], q, model.contact_radius[:, None])
         moved = moved.at[..., 1].set(jnp.maximum(moved[..., 1], model.contact_radius[:, None]))
         q = jnp.where(onehot[..., None], moved, q)
         picker_q = picker_q.at[:, p].set(new)
@@ -93,8 +118,9 @@ def _shift(a, dr, dc, ny, nx):
     return out, valid
 
 
-def project_contacts(model: Model, p, picker_q):
-    """Mirror of ``project_contacts``: picker spheres, then boxes, then the ground last."""
+def project_contacts(model: Model, p, prev, picker_q):
+    """Mirror of ``project_contacts``: picker spheres, then boxes (entered from ``prev``), then
+    the ground last."""
     r = model.contact_radius[:, None]
     for k in range(picker_q.shape[1]):
         c = picker_q[:, k][:, None, :]
@@ -103,17 +129,7 @@ def project_contacts(model: Model, p, picker_q):
         length = _norm(d)[..., None]
         hit = (length < rad) & (length > _EPS)
         p = jnp.where(hit, c + d * (rad / jnp.where(hit, length, 1.0)), p)
-    for b in range(model.box_center.shape[1]):
-        c = model.box_center[:, b][:, None, :]
-        h = model.box_half[:, b][:, None, :] + r[..., None]
-        loc = p - c
-        depth = h - jnp.abs(loc)
-        inside = jnp.all(depth > 0.0, axis=-1)
-        dx, dy, dz = depth[..., 0], depth[..., 1], depth[..., 2]
-        ax = jnp.where((dx <= dy) & (dx <= dz), 0, jnp.where(dy <= dz, 1, 2))
-        sgn = jnp.where(loc >= 0.0, 1.0, -1.0)
-        pushed = jnp.where(jnp.arange(3) == ax[..., None], c + sgn * h, p)
-        p = jnp.where(inside[..., None], pushed, p)
+    p = push_out_of_boxes(model, p, prev, r)
     p = p.at[..., 1].set(jnp.maximum(p[..., 1], r))
     return p
 
@@ -200,7 +216,7 @@ def solve(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
             acc = acc + jnp.where(ok[..., None], corr, 0.0)
             cnt = cnt + ok.astype(x.dtype)
     p = x + jnp.where((cnt > 0.0)[..., None], acc * (cfg.relaxation / jnp.maximum(cnt, 1.0))[..., None], 0.0)
-    p = project_contacts(model, p, picker_q)
+    p = project_contacts(model, p, x0, picker_q)
     return jnp.where((w > 0.0)[..., None], p, x)
 
 

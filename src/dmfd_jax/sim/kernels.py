@@ -27,6 +27,54 @@ def eff_w(inv_mass: wp.array2d(dtype=float), held: wp.array2d(dtype=wp.int32), e
     return w
 
 
+@wp.func
+def box_axis(depth: wp.vec3):
+    ax = int(2)
+    if depth[0] <= depth[1] and depth[0] <= depth[2]:
+        ax = 0
+    elif depth[1] <= depth[2]:
+        ax = 1
+    return ax
+
+
+@wp.func
+def push_out_of_boxes(
+    p: wp.vec3,
+    prev: wp.vec3,
+    e: int,
+    r: float,
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+):
+    """A point of radius r pushed out of each box in turn through the face it entered by: of the
+    slabs ``prev`` (where it came from) lay outside, the one it entered last. The nearest face
+    would push a particle sliding sideways into a box that stands on the table down through the
+    box's bottom, into the table. ``prev`` inside too: the nearest face."""
+    for b in range(box_center.shape[1]):
+        c = box_center[e, b]
+        h = box_half[e, b] + wp.vec3(r, r, r)
+        loc = p - c
+        depth = wp.vec3(h[0] - wp.abs(loc[0]), h[1] - wp.abs(loc[1]), h[2] - wp.abs(loc[2]))
+        if depth[0] > 0.0 and depth[1] > 0.0 and depth[2] > 0.0:
+            ploc = prev - c
+            ax = int(box_axis(depth))
+            side = float(loc[ax])
+            best = float(-1.0)
+            for k in range(3):
+                out = wp.abs(ploc[k]) - h[k]
+                if out >= 0.0:
+                    t = out / (out + depth[k])  # share of the move made before entering slab k
+                    if t > best:
+                        best = t
+                        ax = k
+                        side = ploc[k]
+            sgn = 1.0
+            if side < 0.0:
+                sgn = -1.0
+            p[ax] = c[ax] + sgn * h[ax]
+    return p
+
+
 @wp.kernel
 def picker_kernel(
     action: wp.array2d(dtype=wp.vec4),
@@ -35,14 +83,18 @@ def picker_kernel(
     picker_high: wp.array(dtype=wp.vec3),
     contact_radius: wp.array(dtype=float),
     inv_mass: wp.array2d(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
     speed: float,
     q: wp.array2d(dtype=wp.vec3),
     picker_q: wp.array2d(dtype=wp.vec3),
     held: wp.array2d(dtype=wp.int32),
 ):
-    """Per env, pickers in order: release if the pick flag is off, move (clipped to bounds),
-    grasp the nearest free particle within reach of the *old* centre, carry the held one
-    (never below the floor: a picker low over the ground would otherwise bury it)."""
+    """Per env, pickers in order: release if the pick flag is off, move (clipped to bounds, then
+    the sphere pushed out of the static boxes: the reference's bounds reach 5 cm into the table),
+    grasp the nearest free particle within reach of the *old* centre, carry the held one (pushed
+    out of the boxes and kept above the floor: a kinematic particle meets no other contact, so
+    a picker low over a surface would otherwise bury it)."""
     e = wp.tid()
     n = q.shape[1]
     for p in range(picker_q.shape[1]):
@@ -56,6 +108,7 @@ def picker_kernel(
             wp.clamp(old[1] + a[1] * speed, lo[1], hi[1]),
             wp.clamp(old[2] + a[2] * speed, lo[2], hi[2]),
         )
+        new = push_out_of_boxes(new, old, e, contact_radius[e], box_center, box_half)
         h = int(held[e, p])
         if not pick:
             h = -1
@@ -77,7 +130,7 @@ def picker_kernel(
             if bj >= 0:
                 h = bj
         if h >= 0:
-            x = q[e, h] + (new - old)
+            x = push_out_of_boxes(q[e, h] + (new - old), q[e, h], e, contact_radius[e], box_center, box_half)
             q[e, h] = wp.vec3(x[0], wp.max(x[1], contact_radius[e]), x[2])
         picker_q[e, p] = new
         held[e, p] = h
@@ -293,18 +346,9 @@ def predict_kernel(
 
 
 @wp.func
-def box_axis(depth: wp.vec3):
-    ax = int(2)
-    if depth[0] <= depth[1] and depth[0] <= depth[2]:
-        ax = 0
-    elif depth[1] <= depth[2]:
-        ax = 1
-    return ax
-
-
-@wp.func
 def project_contacts(
     p: wp.vec3,
+    prev: wp.vec3,
     e: int,
     r: float,
     box_center: wp.array2d(dtype=wp.vec3),
@@ -312,8 +356,9 @@ def project_contacts(
     picker_q: wp.array2d(dtype=wp.vec3),
     picker_radius: float,
 ):
-    """Picker spheres, then each box (push out through the nearest face), then the ground
-    (y >= r) last, so no projection can leave a particle below the floor."""
+    """Picker spheres, then each box (push out through the face entered from ``prev``, the
+    substep's start), then the ground (y >= r) last, so no projection can leave a particle below
+    the floor."""
     rad = picker_radius + r
     for k in range(picker_q.shape[1]):
         c = picker_q[e, k]
@@ -321,17 +366,7 @@ def project_contacts(
         length = wp.length(d)
         if length < rad and length > EPS:
             p = c + d * (rad / length)
-    for b in range(box_center.shape[1]):
-        c = box_center[e, b]
-        h = box_half[e, b] + wp.vec3(r, r, r)
-        loc = p - c
-        depth = wp.vec3(h[0] - wp.abs(loc[0]), h[1] - wp.abs(loc[1]), h[2] - wp.abs(loc[2]))
-        if depth[0] > 0.0 and depth[1] > 0.0 and depth[2] > 0.0:
-            ax = box_axis(depth)
-            sgn = 1.0
-            if loc[ax] < 0.0:
-                sgn = -1.0
-            p[ax] = c[ax] + sgn * h[ax]
+    p = push_out_of_boxes(p, prev, e, r, box_center, box_half)
     p = wp.vec3(p[0], wp.max(p[1], r), p[2])
     return p
 
@@ -445,7 +480,7 @@ def solve_kernel(
     p = xi
     if cnt > 0.0:
         p = xi + acc * (relaxation / wp.max(cnt, 1.0))
-    p = project_contacts(p, e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
+    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
     x_out[e, i] = p
 
 

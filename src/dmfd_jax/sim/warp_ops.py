@@ -58,7 +58,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             # PICKERS
             wp.launch(K.picker_kernel, dim=num_envs,
                       inputs=[action, pick_distance, picker_low, picker_high, contact_radius, inv_mass,
-                              cfg.picker_speed],
+                              box_center, box_half, cfg.picker_speed],
                       outputs=[q, picker_q, held])
             # SELF-COLLISION LIST (once per simulator step)
             if use_self and cfg.self_search == "brute":

@@ -47,17 +47,38 @@ def envs_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[3] / "envs"
 
 
+def _dir_problem(d: Path) -> str | None:
+    if d.is_dir():
+        return None
+    where = f"DMFD_ENVS={os.environ['DMFD_ENVS']}" if os.environ.get("DMFD_ENVS") else f"spec directory {d}"
+    return f"{where}: environment spec directory not found (DMFD_ENVS names the folder of envs/*.toml)"
+
+
 @functools.cache
-def _specs(directory: str) -> dict[str, TaskSpec]:
+def _load_all(directory: str) -> tuple[dict[str, TaskSpec], dict[str, SpecError]]:
+    """(valid specs, errors) by file name: each file is loaded on its own, so one broken spec
+    disables only its own environment."""
+    good: dict[str, TaskSpec] = {}
+    bad: dict[str, SpecError] = {}
     d = Path(directory)
-    if not d.is_dir():
-        raise FileNotFoundError(f"environment spec directory {d} not found (set DMFD_ENVS)")
-    return {p.stem: load(p, OBJECT_TYPES) for p in sorted(d.glob("*.toml"))}
+    if _dir_problem(d) is None:
+        for p in sorted(d.glob("*.toml")):
+            try:
+                good[p.stem] = load(p, OBJECT_TYPES)
+            except SpecError as err:
+                bad[p.stem] = err
+    return good, bad
 
 
 def specs() -> dict[str, TaskSpec]:
-    """All environment specs by name (validated; a bad file raises SpecError naming the field)."""
-    return _specs(str(envs_dir()))
+    """The valid environment specs by name (a broken file is left out; :func:`spec_errors` has
+    its SpecError naming the field, and ``make(name)`` raises it)."""
+    return dict(_load_all(str(envs_dir()))[0])
+
+
+def spec_errors() -> dict[str, SpecError]:
+    """The SpecError of every broken spec file, by file name."""
+    return dict(_load_all(str(envs_dir()))[1])
 
 
 def get_spec(name: str) -> TaskSpec:
@@ -65,6 +86,11 @@ def get_spec(name: str) -> TaskSpec:
     for spec in all_specs.values():
         if name == spec.name or name in spec.aliases:
             return spec
+    problem = _dir_problem(envs_dir())
+    if problem:
+        raise ValueError(problem)
+    if name in spec_errors():
+        raise spec_errors()[name]
     valid = sorted(set(all_specs) | {a for s in all_specs.values() for a in s.aliases})
     raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(valid)}")
 
@@ -89,12 +115,23 @@ def make_env(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon
     return env, params
 
 
+def _broken(err: Exception, **_):
+    raise err
+
+
 def register_all() -> None:
+    """Register every valid spec; a broken one is registered as its own error (so ``make`` names
+    the file and field), and a missing spec directory makes ``make`` say so."""
     for name, spec in specs().items():
         _env.register(name, functools.partial(make_env, spec), aliases=spec.aliases)
+    for name, err in spec_errors().items():
+        _env.register(name, functools.partial(_broken, err))
+    problem = _dir_problem(envs_dir())
+    if problem:
+        _env.set_problem(problem)
 
 
 register_all()
 
 __all__ = ["TASKS", "Bank", "Demos", "EnvParams", "EnvState", "Expert", "SpecError", "Task", "TaskEnv",
-           "TaskSpec", "envs_dir", "get_spec", "make_env", "make_task", "spec_hash", "specs"]
+           "TaskSpec", "envs_dir", "get_spec", "make_env", "make_task", "spec_errors", "spec_hash", "specs"]

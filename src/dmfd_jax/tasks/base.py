@@ -266,8 +266,10 @@ class Task:
         raise NotImplementedError
 
     def normalized(self, p: jnp.ndarray, p0: jnp.ndarray) -> jnp.ndarray:
-        """[E] p_hat = (p - p0) / (p_opt - p0) with p_opt = 0 (the cloth tasks)."""
-        return (p - p0) / jnp.maximum(-p0, 1e-9)
+        """[E] p_hat = (p - p0) / (p_opt - p0) with p_opt = 0 (the cloth tasks), as 1 - p / p0: the
+        compiler may contract p's last product into p - p0 as a fused multiply-add, so an unmoved
+        state would score ~1e-9 instead of exactly 0; the ratio of equal values is exactly 1."""
+        return 1.0 - p / jnp.minimum(p0, -1e-9)
 
     # -- rendering, expert --------------------------------------------------------------------
     def camera(self):
@@ -430,9 +432,13 @@ class TaskEnv:
         state = self._from_demos(params, episode, step)
         return state, self._fresh(state, self.observe(state.sim, state.model))
 
-    @_jit_method
     def step(self, key, state: EnvState, action, params: EnvParams) -> tuple[EnvState, TimeStep]:
-        """One env step. Never resets (see :meth:`reset_where`)."""
+        """One env step. Never resets (see :meth:`reset_where`). ``action``: anything
+        ``jnp.asarray`` takes (a nested list too: jit would trace a list as a tree of scalars)."""
+        return self._step(key, state, jnp.asarray(action, jnp.float32), params)
+
+    @_jit_method
+    def _step(self, key, state: EnvState, action, params: EnvParams) -> tuple[EnvState, TimeStep]:
         del key  # the dynamics are deterministic
         e, p = self.num_envs, self.task.num_pickers
         if tuple(jnp.shape(action)) != (e, 4 * p):

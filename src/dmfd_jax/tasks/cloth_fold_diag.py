@@ -8,8 +8,22 @@ state) to y = 0.1; here the bank holds one state settled on the table and RSI st
 restored as stored. Pinned: the pin box (half (0.1, 0.04, 0.1) at (0.25, 0.12, -0.25))
 intersects the cloth near the (+x, -z) corner and the particles under it are pinned (inverse
 mass 0, :func:`dmfd_jax.sim.pin_inside_box`). Unpinned: the same box moved to x = 3.25 (out of
-the scene), nothing pinned. One picker starts at (-0.372, 0.15, 0) (the column-0 edge midpoint),
+the scene), nothing pinned. One picker starts at (-0.372, 0.165, 0) (the column-0 edge midpoint),
 bounds x in [-1.022, 0.278], z in [-0.35, 0.35], y in [0.05, 0.45].
+
+Two deviations from the reference, both for a cloth that does what cloth does:
+
+* Contacts: the reference's picker bounds reach y = 0.05, 5 cm into the table, and its held
+  particles meet no static box, so a policy could carry a particle into the table (to the floor),
+  tear the edges around it and shoot particles out on release. Here the picker centre and a held
+  particle are pushed out of the table and the pin box like any particle
+  (:func:`dmfd_jax.sim.kernels.push_out_of_boxes`, through the face they entered by), so no
+  particle is ever inside a box. The picker's sphere itself may still overlap the table: keeping
+  it out by its 5 cm radius would stop the expert, which grasps from 4.3 cm above the particle.
+* Reset: the reference's start height 0.15 puts the picker sphere (radius 0.05 + contact 0.005)
+  1 cm into the cloth lying at 0.105, so a zero action moved 800 particles in the first step
+  (p_hat 0.0023 for an idle agent). The picker starts at 0.165, clear of the cloth: the reset is
+  at rest and a zero action leaves p_hat at exactly 0.
 
 Reduced state (15): corners [0, nx (ny - 1), nx - 1, nx ny - 1] (12) and the picker (3).
 
