@@ -4,6 +4,7 @@ writing a checkpoint resumes from the last complete one, bitwise equal to an uni
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -107,6 +108,11 @@ def test_corrupt_last_checkpoint_changes_nothing_and_names_the_valid_one(uninter
     assert "\n" not in msg and msg.startswith("error: checkpoint ") and "truncated or corrupted" in msg, msg
     assert "step 16 is valid" in msg and "--no-resume" in msg, msg
     assert _snapshot(run) == before  # config.json, learning_curve.png, tb/, checkpoints/: untouched
+
+    # the way out it names: --no-resume starts afresh and keeps the old checkpoints aside
+    main(dataclasses.replace(cfg, resume=False))
+    assert sorted(os.listdir(run / "checkpoints.old1")) == ["16", "24", "8"]
+    assert sorted(os.listdir(ck)) == ["16", "24", "32"]
 
     # another config: refused before anything is written, too
     cfg = tyro.cli(TrainConfig, args=[*ARGS, "--run-dir", str(uninterrupted / "a"), "--agent.hidden-dim", "16"])
