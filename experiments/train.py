@@ -4,8 +4,10 @@
     python experiments/train.py --help        # every field of the config, documented
 
 Writes to --run-dir: train/eval JSONL + CSV, TensorBoard events, learning_curve.png, checkpoints/
-(resumed automatically), final_eval.json. Bad settings exit with one error line before anything is
-compiled.
+(resumed automatically), final_eval.json. Bad settings, a bad demo dataset and a checkpoint that
+cannot be resumed (corrupt, or saved with another config) exit with one error line before anything
+is compiled or written; a checkpoint whose save was interrupted (killed) is skipped, and the run
+resumes from the last complete one. --no-resume starts afresh and moves old checkpoints aside.
 """
 
 from __future__ import annotations

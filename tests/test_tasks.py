@@ -262,7 +262,8 @@ def test_diagonal_bank_rests_on_the_table_and_pins_under_the_box(cache):
         w = np.asarray(b.sim.inv_mass)[0]
         under = np.all(np.abs(q - [0.25, 0.12, -0.25]) <= np.asarray([0.1, 0.04, 0.1]) + 0.005, axis=-1)
         assert (w == 0).sum() == (under.sum() if pinned else 0) and (not pinned or under.sum() > 4)
-        np.testing.assert_allclose(np.asarray(b.sim.picker_q)[0, 0], [-0.371875, 0.15, 0.0], atol=1e-4)
+        # 0.165, not the reference's 0.15: the picker starts clear of the cloth (issue 16)
+        np.testing.assert_allclose(np.asarray(b.sim.picker_q)[0, 0], [-0.371875, 0.165, 0.0], atol=1e-4)
         np.testing.assert_allclose(np.asarray(b.model.picker_low)[0], [-1.021875, 0.05, -0.35], atol=1e-4)
         np.testing.assert_allclose(np.asarray(b.model.picker_high)[0], [0.278125, 0.45, 0.35], atol=1e-4)
 
