@@ -49,7 +49,8 @@ def experts() -> str:
 
 
 def bench_sim() -> str:
-    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | file |", "|---|---|---|---|---|---|---|"]
+    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | file |",
+            "|---|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_sim_*.json")):
         recs = json.loads(path.read_text())
         recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
@@ -57,9 +58,8 @@ def bench_sim() -> str:
         for task, res, b in keys:
             rate = {r["backend"]: r["env_steps_per_s"] for r in recs
                     if (r["task"], r["resolution"], r["batch"]) == (task, res, b)}
-            fmt = lambda k: f"{rate[k]:,.0f}" if k in rate else "—"  # noqa: E731
-            dev = recs[0]["device"]
-            rows.append(f"| {dev} | {task} | {res} | {b} | {fmt('warp')} | {fmt('jax')} | {path.name} |")
+            warp, twin = (f"{rate[k]:,.0f}" if k in rate else "—" for k in ("warp", "jax"))
+            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {path.name} |")
     return "\n".join(rows)
 
 
@@ -70,10 +70,10 @@ def bench_gym() -> str:
         recs = json.loads(path.read_text())
         for task, b in sorted({(r["task"], r["batch"]) for r in recs}):
             rate = {r["mode"]: r for r in recs if (r["task"], r["batch"]) == (task, b)}
-            fmt = lambda k: f"{rate[k]['env_steps_per_s']:,.0f}" if k in rate else "—"  # noqa: E731
+            scan, step, vec = (f"{rate[k]['env_steps_per_s']:,.0f}" if k in rate else "—"
+                               for k in ("functional_scan", "functional_step", "gym_vector"))
             any_rec = next(iter(rate.values()))
-            rows.append(f"| {any_rec['device']} | {task} | {b} | {fmt('functional_scan')} | {fmt('functional_step')} "
-                        f"| {fmt('gym_vector')} | {any_rec['commit']} |")
+            rows.append(f"| {any_rec['device']} | {task} | {b} | {scan} | {step} | {vec} | {any_rec['commit']} |")
     return "\n".join(rows)
 
 
