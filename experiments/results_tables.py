@@ -49,9 +49,11 @@ def experts() -> str:
 
 
 def bench_sim() -> str:
-    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | file |",
+    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | commit |",
             "|---|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_sim_*.json")):
+        if path.name.startswith("bench_sim_graph_modes"):
+            continue
         recs = json.loads(path.read_text())
         recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
         keys = sorted({(r["task"], r["resolution"], r["batch"]) for r in recs})
@@ -59,7 +61,35 @@ def bench_sim() -> str:
             rate = {r["backend"]: r["env_steps_per_s"] for r in recs
                     if (r["task"], r["resolution"], r["batch"]) == (task, res, b)}
             warp, twin = (f"{rate[k]:,.0f}" if k in rate else "—" for k in ("warp", "jax"))
-            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {path.name} |")
+            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {recs[0].get('commit', '—')} |")
+    return "\n".join(rows)
+
+
+def graph_modes() -> str:
+    modes = ("none", "jax", "warp", "warp_staged")
+    rows = ["| device | scene | B | " + " | ".join(f"`{m}`" for m in modes) + " | commit |",
+            "|---|---|---|" + "---|" * len(modes) + "---|"]
+    for path in sorted(RESULTS.glob("bench_sim_graph_modes_*.json")):
+        recs = json.loads(path.read_text())
+        for task, b in sorted({(r["task"], r["batch"]) for r in recs}):
+            rate = {r["graph_mode"]: r["env_steps_per_s"] for r in recs if (r["task"], r["batch"]) == (task, b)}
+            cells = " | ".join(f"{rate[m]:,.0f}" if m in rate else "—" for m in modes)
+            rows.append(f"| {recs[0]['device']} | {task} | {b} | {cells} | {recs[0].get('commit', '—')} |")
+    return "\n".join(rows)
+
+
+def bench_render() -> str:
+    rows = ["| device | scene | B | frames/s (32 × 32, 4 × 4 samples) | env step state / image (env-steps/s) | commit |",
+            "|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_render_*.json")):
+        for r in json.loads(path.read_text()):
+            if r.get("kind") == "env_step":
+                rows.append(f"| {r['device']} | {r['task']} env step | {r['batch']} | — | "
+                            f"{r['state_env_steps_per_s']:,.0f} / {r['image_env_steps_per_s']:,.0f} "
+                            f"(image/state {r['image_over_state']:.2f}) | {r.get('commit', '—')} |")
+            else:
+                rows.append(f"| {r['device']} | {r['task']} | {r['batch']} | {r['frames_per_s']:,.0f} | — "
+                            f"| {r.get('commit', '—')} |")
     return "\n".join(rows)
 
 
@@ -77,7 +107,8 @@ def bench_gym() -> str:
     return "\n".join(rows)
 
 
-TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim, "bench_gym": bench_gym}
+TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim, "graph_modes": graph_modes,
+          "bench_render": bench_render, "bench_gym": bench_gym}
 MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 
 

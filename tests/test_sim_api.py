@@ -85,7 +85,7 @@ def test_finite_under_2000_random_steps():
 def test_nan_and_out_of_range_actions_are_sanitised():
     model, state = _varied_batch(num_envs=2)
     bad = jnp.asarray([[[np.nan, 5.0, -np.inf, 3.0]], [[0.2, np.nan, 0.0, np.nan]]], jnp.float32)
-    good = jnp.asarray([[[0.0, 1.0, 0.0, 1.0]], [[0.2, 0.0, 0.0, 0.0]]], jnp.float32)
+    good = jnp.asarray([[[0.0, 1.0, -1.0, 1.0]], [[0.2, 0.0, 0.0, 0.0]]], jnp.float32)  # -inf clips like -1e6
     np.testing.assert_array_equal(np.asarray(sim.sanitize_action(bad)), np.asarray(good))
     a = sim.step_jit(model, state, bad, CFG)
     b = sim.step_jit(model, state, good, CFG)

@@ -15,11 +15,11 @@ lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? $*]" | cut -c1-160; }
 part=${1:-sim}
 if [[ $part == sim ]]; then
   # -rs lists skips: the gpu-marked tests must show as passed, not skipped
-  lim 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py \
+  lim 110 python3 -m pytest -q -rs -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py \
     tests/test_sim_physics.py tests/test_render.py > "$OUT/tests_gpu.txt" 2>&1; tail -n 8 "$OUT/tests_gpu.txt"
-  lim 200 python3 experiments/bench_sim.py --out "$OUT/bench_sim.json" > "$OUT/bench_sim.txt" 2>&1; cat "$OUT/bench_sim.txt"
+  lim 170 python3 experiments/bench_sim.py --out "$OUT/bench_sim.json" > "$OUT/bench_sim.txt" 2>&1; cat "$OUT/bench_sim.txt"
   for m in none jax warp warp_staged; do
-    DMFD_WARP_GRAPH_MODE=$m lim 45 python3 experiments/bench_sim.py --tasks rope cloth --batches 1 1024 \
+    DMFD_WARP_GRAPH_MODE=$m lim 32 python3 experiments/bench_sim.py --tasks rope cloth --batches 1 1024 \
       --backends warp --repeats 3 --min-time 0.5 --out "$OUT/gm_$m.json" 2>&1 | grep -E "^(rope|cloth) "
   done
   python3 - "$OUT" <<'PY'
@@ -29,7 +29,7 @@ for f in sorted(glob.glob(f"{out}/gm_*.json")):
     rows += json.load(open(f)); os.remove(f)
 json.dump(rows, open(f"{out}/bench_sim_graph_modes.json", "w"), indent=1)
 PY
-  lim 150 python3 experiments/bench_render.py --out-dir "$OUT" > "$OUT/bench_render.txt" 2>&1; tail -n 20 "$OUT/bench_render.txt"
+  lim 130 python3 experiments/bench_render.py --out-dir "$OUT" > "$OUT/bench_render.txt" 2>&1; tail -n 20 "$OUT/bench_render.txt"
 fi
 if [[ $part == train ]]; then
   B="python3 experiments/bench_train.py --out-dir $OUT --tag gpu"

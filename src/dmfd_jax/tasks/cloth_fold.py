@@ -102,6 +102,7 @@ class FoldPlan:
     # starts at once. The descent and the fold arc then leave the grasp point on opposite sides: no
     # observation (which does not say whether a particle is held) is labelled both "go down" and "lift".
     pick_in_descent: bool = False
+    descend_through: bool = False  # with pick_in_descent: after a grasp on the way down, go on to the grasp point
     descend_speed: float = 0.0   # 0: as fast as the pickers move
     over_offset: tuple = (0.0, 0.0)
 
@@ -154,7 +155,8 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         start_fold = phase == GRASP
         if plan.pick_in_descent:  # grasped on the way down: fold from here, this very step
             holding = jnp.all(s.held >= 0, axis=-1)
-            start_fold = start_fold | ((phase == DESCEND) & holding)
+            through = at_grasp if plan.descend_through else True  # the held particle is kept out of the table
+            start_fold = start_fold | ((phase == DESCEND) & holding & through)
         end = jnp.clip(target_fn(env_state), low, high)
         arc_len = jnp.pi * jnp.max(jnp.linalg.norm((end - pk)[..., [0, 2]], axis=-1), axis=-1) / 2
         steps = jnp.maximum(plan.min_steps, jnp.ceil(arc_len / plan.speed)).astype(jnp.int32)
