@@ -61,7 +61,8 @@ def bench_sim() -> str:
             rate = {r["backend"]: r["env_steps_per_s"] for r in recs
                     if (r["task"], r["resolution"], r["batch"]) == (task, res, b)}
             warp, twin = (f"{rate[k]:,.0f}" if k in rate else "—" for k in ("warp", "jax"))
-            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {recs[0].get('commit', '—')} |")
+            commit = recs[0].get("commit", "—")
+            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {commit} |")
     return "\n".join(rows)
 
 
@@ -79,7 +80,7 @@ def graph_modes() -> str:
 
 
 def bench_render() -> str:
-    rows = ["| device | scene | B | frames/s (32 × 32, 4 × 4 samples) | env step state / image (env-steps/s) | commit |",
+    rows = ["| device | scene | B | frames/s (32 × 32, 4 × 4 samples) | env step state / image (steps/s) | commit |",
             "|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_render_*.json")):
         for r in json.loads(path.read_text()):
