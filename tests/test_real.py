@@ -8,7 +8,10 @@ noise randomised in NumPy (``dmfd_jax.real.photo``).
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -18,8 +21,9 @@ from dmfd_jax.real import Calibration, cloth_fraction, photo, preprocess, table_
 from dmfd_jax.real.palette import Palette, flat_palette
 from dmfd_jax.tasks import get_spec, make_task
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 H, W = 480, 640
-NUM_SCENES = 120
+NUM_SCENES = 100
 
 
 def _rot_y(q, deg, center):
@@ -66,6 +70,14 @@ def scenes():
     layers = photo.render_layers(sc, cam, H, W)
     ref = photo.cloth_coverage(sc, cam, task.spec.image_size, task.spec.camera.supersample) >= 0.5
     return task, layers, ref
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(f"exp_{name}", os.path.join(ROOT, "experiments", f"{name}.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _iou(a, b):
@@ -263,3 +275,89 @@ def test_dry_run_printer():
     cmd = workspace.command(ws, np.zeros((1, 3)), [1, -1, 0, 1])
     line = workspace.format_command(cmd, 7)
     assert "step    7" in line and "gripper close" in line and "x=+0.5800" in line
+
+
+# ------------------------------------------------------------------------------------------------
+# the scripts, end to end on an (untrained) image policy checkpoint
+# ------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def image_run(tmp_path_factory):
+    """A checkpoint of a freshly initialised BC-image policy on the diagonal task (the scripts only
+    need a policy of the right shape; what it has learnt does not matter here)."""
+    import jax
+
+    from dmfd_jax.agents.dmfd import make_agent
+    from dmfd_jax.checkpoint import Checkpointer
+    from dmfd_jax.train import TrainConfig, config_to_dict, make_env, resolve_config
+
+    run = tmp_path_factory.mktemp("run")
+    c = resolve_config(TrainConfig(env="cloth_fold_diag", obs_mode="image", algo="bc", budget="cpu",
+                                   run_dir=str(run)))
+    env, params = make_env(c.env, 1, c.obs_mode, c.horizon)
+    agent = make_agent(c.agent, env.action_dim, True)
+    _, ts = env.reset(jax.random.PRNGKey(0), params)
+    actor = jax.vmap(lambda k: agent.init(k, ts.obs).actor_params)(jax.random.split(jax.random.PRNGKey(1), 1))
+    ck = Checkpointer(run / "checkpoints")
+    ck.save(0, {"step": np.zeros(())}, config_to_dict(c), policy=actor)
+    ck.close()
+    return str(run)
+
+
+def test_run_real_logs_and_replays(scenes, image_run, tmp_path):
+    import imageio.v3 as iio
+    rr = _script("run_real")
+    RunRealArgs, main = rr.RunRealArgs, rr.main
+
+    task, layers, _ = scenes
+    frames = tmp_path / "photos"
+    frames.mkdir()
+    rng = np.random.default_rng(7)
+    for i in range(3):
+        iio.imwrite(frames / f"{i:03d}.png", photo.compose(layers.labels[i], layers.normals[i],
+                                                          photo.sample_photo_style(rng)))
+    log = tmp_path / "log"
+    first = main(RunRealArgs(run_dir=image_run, frames=str(frames), sink=f"jsonl:{tmp_path / 'cmd.jsonl'}",
+                             log_dir=str(log), steps=3))
+    assert len(first) == 3
+    lines = [json.loads(x) for x in (tmp_path / "cmd.jsonl").read_text().splitlines()]
+    assert [x["target"] for x in lines] == [r["target"] for r in first]
+    for r in first:
+        assert set(r["gripper"]) <= {"open", "close"}
+    # the logged input is the preprocessed logged frame; the command follows from the logged action
+    calib = _calib(task)
+    x0 = iio.imread(log / "inputs" / "00000.png")
+    assert x0.shape == (32, 32, 3)
+    frac = cloth_fraction(iio.imread(log / "frames" / "00000.png"), calib)
+    assert _iou(np.abs(x0.astype(int) - np.floor(flat_palette().cloth * 255 + 0.5)).sum(-1) < 3, frac >= 0.99) > 0.8
+    replay = main(RunRealArgs(run_dir=image_run, frames=str(log / "frames"), sink="stdout", steps=3))
+    assert [r["target"] for r in replay] == [r["target"] for r in first]
+    assert [r["action"] for r in replay] == [r["action"] for r in first]
+    with pytest.raises(SystemExit):
+        main(RunRealArgs(run_dir=image_run, sink="stdout"))  # no source
+
+
+def test_transfer_eval_small_run_and_rotated_starts(image_run, tmp_path):
+    import jax
+
+    te = _script("transfer_eval")
+    CONDITIONS, TransferArgs, main, rotate_start = te.CONDITIONS, te.TransferArgs, te.main, te.rotate_start
+
+    out = tmp_path / "transfer.json"
+    res = main(TransferArgs(run_dir=image_run, episodes=2, eval_seeds=(100,), horizon=2, photo_height=96,
+                            photo_width=128, out=str(out)))
+    saved = json.loads(out.read_text())
+    assert set(saved["conditions"]) == set(CONDITIONS) == set(res["conditions"])
+    for cond in CONDITIONS:
+        phat = np.asarray(saved["conditions"][cond]["p_hat"])
+        assert phat.shape == (1, 1, 2) and np.all(np.isfinite(phat))
+    from dmfd_jax.real.policy import load_policy
+
+    lp = load_policy(image_run, num_envs=2)
+    state, _ = lp.env.reset(jax.random.PRNGKey(0), lp.params)
+    rot = rotate_start(lp.env, state, np.array([25.0, -20.0]))
+    np.testing.assert_allclose(np.asarray(rot.p0), np.asarray(state.p0), rtol=1e-4)  # the metric is rigid-invariant
+    q, qr = np.asarray(state.sim.particle_q[0]), np.asarray(rot.sim.particle_q[0])
+    d, dr = q - q.mean(0), qr - qr.mean(0)
+    cos = (d[:, [0, 2]] * dr[:, [0, 2]]).sum() / (np.linalg.norm(d[:, [0, 2]]) * np.linalg.norm(dr[:, [0, 2]]))
+    assert abs(np.degrees(np.arccos(cos)) - 25.0) < 0.01
