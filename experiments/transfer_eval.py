@@ -31,6 +31,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -101,8 +102,13 @@ def photo_observation(env, state, styles, camera, calib, h: int, w: int) -> np.n
 
     layers = photo.render_layers(env.task.scene(state.sim, state.model), camera, h, w)
     palette = task_palette(env, state.sim, state.model)
-    return np.stack([preprocess(photo.compose(layers.labels[i], layers.normals[i], styles[i]), calib,
-                                palette.take(i)) for i in range(len(styles))])
+
+    def one(i):
+        return preprocess(photo.compose(layers.labels[i], layers.normals[i], styles[i]), calib, palette.take(i))
+
+    # NumPy releases the GIL in its array loops: threads spread the per-env photographs over the cores
+    with ThreadPoolExecutor(max_workers=min(len(styles), os.cpu_count() or 1)) as pool:
+        return np.stack(list(pool.map(one, range(len(styles)))))
 
 
 def run_condition(lp, seed_params, eval_seed: int, condition: str, args: TransferArgs) -> np.ndarray:
