@@ -266,7 +266,7 @@ def test_command_follows_the_simulators_picker():
         a = rng.uniform(-1, 1, 4).astype(np.float32)
         a[:3] *= 3.0  # some steps run into the picker's box
         cmd = workspace.command(ws, np.asarray(state.picker_q[0], np.float64), np.clip(a, -1, 1), low, high)
-        state = sim.step_jit(model, state, jnp.asarray(np.clip(a, -1, 1))[None, None], TEST_CLOTH, "jax")
+        state = sim.step_jit(model, state, jnp.asarray(np.clip(a, -1, 1))[None, None], TEST_CLOTH, "warp")
         np.testing.assert_allclose(np.asarray(state.picker_q[0]), cmd.picker, atol=2e-6)
 
 
