@@ -19,6 +19,8 @@ Conditions (each: every trained seed x every eval seed x ``episodes`` episodes):
 * ``rotated_randomised``: both (the paper's real-robot experiment in simulation).
 
 The transfer estimate is ``clean - randomised`` (the paper measured 0.913 -> 0.856 on its robot).
+The randomised conditions also record a policy-free observation gap: how far each preprocessed
+photograph is from the simulator's clean image of the same state.
 Results: experiments/results/transfer_<device>.json (commit, command, settings, per-episode p_hat).
 """
 
@@ -111,8 +113,11 @@ def photo_observation(env, state, styles, camera, calib, h: int, w: int) -> np.n
         return np.stack(list(pool.map(one, range(len(styles)))))
 
 
-def run_condition(lp, seed_params, eval_seed: int, condition: str, args: TransferArgs) -> np.ndarray:
-    """p_hat(H) [episodes] of one trained seed under one condition and eval seed."""
+def run_condition(lp, seed_params, eval_seed: int, condition: str, args: TransferArgs) -> tuple[np.ndarray, dict]:
+    """(p_hat(H) [episodes], observation gap) of one trained seed under one condition and eval seed.
+    The observation gap (randomised conditions; policy-free) compares, every step, the policy's
+    preprocessed photograph with the simulator's clean image of the same state: mean absolute
+    difference (0..255) and the fraction of pixels off by more than 32 in some channel."""
     import jax
     import jax.numpy as jnp
 
@@ -136,13 +141,18 @@ def run_condition(lp, seed_params, eval_seed: int, condition: str, args: Transfe
         calib = Calibration(size=env.spec.image_size, supersample=env.spec.camera.supersample,
                             region=table_region(task, h, w))
     act = jax.jit(lambda obs: jnp.clip(lp.agent.act(seed_params, obs), -1.0, 1.0))
+    mad, off = [], []
     for k in jax.random.split(key, env.horizon):
         obs = ts.obs
         if randomise:
-            obs = Observation(state=obs.state, image=jnp.asarray(
-                photo_observation(env, state, styles, cam, calib, h, w)))
+            x = photo_observation(env, state, styles, cam, calib, h, w)
+            diff = np.abs(x.astype(np.int32) - np.asarray(obs.image, np.int32))
+            mad.append(float(diff.mean()))
+            off.append(float((diff.max(-1) > 32).mean()))
+            obs = Observation(state=obs.state, image=jnp.asarray(x))
         state, ts = env.step(k, state, act(obs), params)
-    return np.asarray(ts.info["normalized_performance"], np.float64)
+    gap = {"mean_abs_diff": float(np.mean(mad)), "frac_pixels_off": float(np.mean(off))} if mad else {}
+    return np.asarray(ts.info["normalized_performance"], np.float64), gap
 
 
 def stats(x: np.ndarray) -> dict:
@@ -173,9 +183,13 @@ def main(args: TransferArgs) -> dict:
     results: dict = {}
     for cond in conditions:
         t0 = time.time()
-        phat = np.stack([np.stack([run_condition(lp, lp.seed_params(i), s, cond, args) for s in args.eval_seeds])
-                         for i in range(lp.num_seeds)])  # [train_seeds, eval_seeds, episodes]
+        runs = [[run_condition(lp, lp.seed_params(i), s, cond, args) for s in args.eval_seeds]
+                for i in range(lp.num_seeds)]
+        phat = np.asarray([[r[0] for r in row] for row in runs])  # [train_seeds, eval_seeds, episodes]
         results[cond] = {"pooled": stats(phat), "p_hat": phat.tolist(), "seconds": round(time.time() - t0, 1)}
+        gaps = [r[1] for row in runs for r in row if r[1]]
+        if gaps:
+            results[cond]["observation_gap"] = {k: float(np.mean([g[k] for g in gaps])) for k in gaps[0]}
         print(f"{cond:>20}: p_hat {results[cond]['pooled']['mean']:.3f} +- {results[cond]['pooled']['std']:.3f} "
               f"({phat.size} episodes, {results[cond]['seconds']} s)", flush=True)
     gap = None

@@ -351,6 +351,9 @@ def test_transfer_eval_small_run_and_rotated_starts(image_run, tmp_path):
     for cond in CONDITIONS:
         phat = np.asarray(saved["conditions"][cond]["p_hat"])
         assert phat.shape == (1, 1, 2) and np.all(np.isfinite(phat))
+        if cond.endswith("randomised"):
+            gap = saved["conditions"][cond]["observation_gap"]
+            assert 0.0 < gap["mean_abs_diff"] < 60.0 and 0.0 <= gap["frac_pixels_off"] < 0.5
     from dmfd_jax.real.policy import load_policy
 
     lp = load_policy(image_run, num_envs=2)
