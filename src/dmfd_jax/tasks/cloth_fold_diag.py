@@ -113,13 +113,13 @@ class DiagonalPlan(FoldPlan):
 
 # Tuned at the 40 x 40 default (one deterministic episode each; experiments/experts.py measures).
 # The grasp comes from straight above a particle 5 rows and 2 columns in from the corner, whose mirror lies
-# inside the picker's bounds, after a flight at grasp height (hover 0.163 m: the sphere just clears the
+# inside the picker's bounds, after a flight at grasp height (hover 0.161 m: the sphere just clears the
 # cloth): anywhere over the cloth at that height a particle is within reach, so a policy that imitates the
 # expert to a centimetre still grasps when it raises the flag, and the flight in (pick off, at grasp height)
 # never shares an observation with the lift after the grasp (which does not say whether a particle is held).
 # The first expert grasped from outside the edge with half a millimetre of reach to spare; imitating
 # policies missed that grasp.
-UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), hover=0.163, tol=0.01,
+UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), hover=0.161, tol=0.01,
                              grasp_tol=0.015)
 PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0)  # the layer lands over the pin box: release higher
 
