@@ -173,7 +173,7 @@ CPU_LEARNING = dict(demo_noise=0.0, offline_updates=2_000, reward_norm=True,
                     agent=dict(obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
 _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=20, demo_noise=0.05,
                        offline_updates=10_000, eval_every=0)
-# The rope simulates ~100x faster than the cloth on a CPU, so its CPU run can be 10x longer.
+# The rope simulates far faster than the cloth on a CPU, so its CPU run can be longer.
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
                                               chunk_env_steps=2_000),
                       "cloth_fold_diag": _CPU_CLOTH_DIAG, "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG,

@@ -96,15 +96,6 @@ class FoldPlan:
     rise: float = 0.5            # normalised upward speed after release
     tol: float = 2e-3            # position tolerance of the approach phases (m)
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
-    # A descent that a Markov policy can imitate: fly to a point ``over_offset`` (dx, dz) beside the
-    # grasp point, then descend along a slope at most ``descend_speed`` m per step with the grasp flag
-    # already raised, so the grasp happens wherever a particle first comes within reach, and the fold
-    # starts at once. The descent and the fold arc then leave the grasp point on opposite sides: no
-    # observation (which does not say whether a particle is held) is labelled both "go down" and "lift".
-    pick_in_descent: bool = False
-    descend_through: bool = False  # with pick_in_descent: after a grasp on the way down, go on to the grasp point
-    descend_speed: float = 0.0   # 0: as fast as the pickers move
-    over_offset: tuple = (0.0, 0.0)
 
 
 def arc_point(start, end, u, y_max, lift=0.0):
@@ -144,8 +135,6 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         low, high = model.picker_low[:, None], model.picker_high[:, None]
         grasp = jnp.clip(grasp_fn(env_state), low, high)
         over = grasp.at[..., 1].set(jnp.maximum(grasp[..., 1], plan.hover))
-        over = over.at[..., 0].add(plan.over_offset[0]).at[..., 2].add(plan.over_offset[1])
-        over = jnp.clip(over, low, high)
         # PHASE TRANSITIONS (evaluated on the current state)
         phase, k = es.phase, es.k
         xz_ok = jnp.all(jnp.linalg.norm((over - pk)[..., [0, 2]], axis=-1) < plan.tol, axis=-1)
@@ -153,10 +142,6 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
         nxt = jnp.where((nxt == DESCEND) & at_grasp, GRASP, nxt)
         start_fold = phase == GRASP
-        if plan.pick_in_descent:  # grasped on the way down: fold from here, this very step
-            holding = jnp.all(s.held >= 0, axis=-1)
-            through = at_grasp if plan.descend_through else True  # the held particle is kept out of the table
-            start_fold = start_fold | ((phase == DESCEND) & holding & through)
         end = jnp.clip(target_fn(env_state), low, high)
         arc_len = jnp.pi * jnp.max(jnp.linalg.norm((end - pk)[..., [0, 2]], axis=-1), axis=-1) / 2
         steps = jnp.maximum(plan.min_steps, jnp.ceil(arc_len / plan.speed)).astype(jnp.int32)
@@ -172,17 +157,10 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         target = pk
         target = jnp.where((nxt == APPROACH)[:, None, None], over, target)
         target = jnp.where((nxt == DESCEND)[:, None, None], grasp, target)
-        if plan.descend_speed > 0:
-            gap = target - pk
-            dist = jnp.linalg.norm(gap, axis=-1, keepdims=True)
-            slow = pk + gap * jnp.minimum(1.0, plan.descend_speed / jnp.maximum(dist, 1e-9))
-            target = jnp.where((nxt == DESCEND)[:, None, None], slow, target)
         target = jnp.where((nxt == FOLD)[:, None, None], wp, target)
         move = move_towards(target, pk, cfg)
         move = jnp.where((nxt == RELEASE)[:, None, None], jnp.asarray([0.0, plan.rise, 0.0]), move)
         hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD)
-        if plan.pick_in_descent:
-            hold = hold | (nxt == DESCEND)
         pick = jnp.broadcast_to(jnp.where(hold, 1.0, -1.0)[:, None, None], (e, p, 1))
         return (es.replace(phase=nxt, k=k + 1, start=start, end=end, steps=steps),
                 jnp.concatenate([move, pick], -1).reshape(e, 4 * p))
