@@ -40,6 +40,13 @@ def baselines(env_name: str, episodes: int) -> dict:
     return {"random_p_hat": float(rand["normalized_performance"].mean()), "expert_p_hat": float(expert.mean())}
 
 
+def eval_episodes(env_name: str) -> int:
+    """Evaluation episodes per seed of the default budget's run (random and expert use as many)."""
+    from dmfd_jax.train import TrainConfig, resolve_config
+
+    return resolve_config(TrainConfig(env=env_name)).eval_episodes
+
+
 def run_one(env: str, algo: str, seeds: int, run_root: Path, extra: list[str]) -> dict:
     run_dir = run_root / f"{env}_{algo}_s{seeds}"
     cmd = [sys.executable, "experiments/train.py", "--env", env, "--algo", algo, "--obs-mode", "state",
@@ -78,7 +85,7 @@ def main(argv=None) -> list[dict]:
     records = json.loads(a.out.read_text()) if a.out.exists() else []
     done = []
     for env in a.envs:
-        base = {} if a.no_baselines else baselines(env, 10)
+        base = {} if a.no_baselines else baselines(env, eval_episodes(env))
         for algo in a.algos:
             rec = {**run_one(env, algo, a.seeds, a.run_root, a.extra), **base, "commit": stamp, "device": device,
                    "date": time.strftime("%Y-%m-%d")}

@@ -167,17 +167,22 @@ _MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes",
 # The figures these give are in experiments/results/learning_cpu.json (experiments/learning_check.py).
 # Only fields left at None (or, for the agent and the loop sizes, at their defaults) are filled from it.
 CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, eval_every=500,
-                  chunk_env_steps=500, num_envs=10, agent=dict(hidden_dim=256))
+                  eval_episodes=10, chunk_env_steps=500, num_envs=10, agent=dict(hidden_dim=256))
 # The learning knobs, for the paper's tasks (the probe env's tests check the paper's algorithm itself).
 CPU_LEARNING = dict(demo_noise=0.0, offline_updates=2_000, reward_norm=True,
                     agent=dict(obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
-_CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=20, demo_noise=0.05,
-                       offline_updates=10_000, eval_every=0)
+# The diagonal tasks: 40 noisy demos give the coverage (with 20, one seed in three never grasped); they start
+# from one state and are evaluated with the mean action, so every evaluation episode of a seed is the same
+# episode: 4 of them instead of 10 (each costs as much simulation as a demo on a CPU).
+_CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=40, demo_noise=0.05,
+                       offline_updates=10_000, eval_every=0, eval_episodes=4)
+# Cloth Fold: the same recipe; its starts are random (size, rotation), so all 10 evaluation episodes count.
+_CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10)
 # The rope simulates far faster than the cloth on a CPU, so its CPU run can be longer.
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
                                               chunk_env_steps=2_000),
-                      "cloth_fold_diag": _CPU_CLOTH_DIAG, "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG,
-                      "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
+                      "cloth_fold": _CPU_CLOTH_FOLD, "cloth_fold_diag": _CPU_CLOTH_DIAG,
+                      "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG, "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
 
 
 def budget_values(config: TrainConfig) -> dict:
@@ -218,7 +223,7 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     if config.offline_updates is None and "offline_updates" in b:
         fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
     defaults = TrainConfig()
-    for name in ("eval_every", "chunk_env_steps", "num_envs"):
+    for name in ("eval_every", "eval_episodes", "chunk_env_steps", "num_envs"):
         if getattr(config, name) == getattr(defaults, name):
             fill[name] = b[name]
     return dataclasses.replace(config, **fill)

@@ -179,6 +179,13 @@ class ClothFoldPlan(FoldPlan):
     lift: float = 0.05
 
 
+# The pickers fly in at grasp height (the spheres just clear the cloth, where every particle within ~2.6 cm
+# horizontally is in reach) and grasp from straight above the corners once within 1.5 cm: an imitating policy
+# a centimetre off still grasps when it raises the flag. The first plan grasped from 2 cm outside the edge
+# after a 2 mm approach, a bottleneck its imitators could not hit.
+CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015)
+
+
 # ------------------------------------------------------------------------------------------
 # The task
 # ------------------------------------------------------------------------------------------
@@ -283,7 +290,7 @@ class ClothFold(Task):
                                  picker_radius=self.spec.pickers.radius)
 
     # -- expert -------------------------------------------------------------------------------
-    def expert(self, env, plan: ClothFoldPlan = ClothFoldPlan()) -> Expert:
+    def expert(self, env, plan: ClothFoldPlan = CLOTH_FOLD_PLAN) -> Expert:
         nx, ny = self.nx, self.ny
         up = self.spec.pickers.radius + self.spec.object.contact_radius + 0.002
         half = ny // 2
