@@ -60,11 +60,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
-def device_name(jax) -> str:
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else d.device_kind.replace(" ", "_")
-
-
 def measure(a, n: int, env, params, demos) -> dict:
     """Median chunk time with the seeds split over ``n`` devices."""
     import jax
@@ -81,7 +76,8 @@ def measure(a, n: int, env, params, demos) -> dict:
         eval_every=0, checkpoint_every=0, progress=False, tensorboard=False,
         agent=AgentConfig(hidden_dim=a.hidden_dim, batch_size=a.batch_size)))
     mesh = train_mesh(cfg)
-    init_v, chunk_v, _ = jitted_train(cfg, env)
+    trainer = jitted_train(cfg, env)
+    init_v, chunk_v = trainer.init, trainer.train_chunk
     params, demos = put_replicated((params, demos if cfg.use_demos else None), mesh)
     t0 = time.perf_counter()
     runner = init_v(put_seeds(seed_keys(cfg), mesh), params, demos)
@@ -107,10 +103,10 @@ def main(argv=None) -> list[dict]:
             raise SystemExit("error: --host-devices must be set before JAX is imported")
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={a.host_devices}".strip()
-    sys.path.insert(0, str(ROOT / "src"))
     import jax
 
     from dmfd_jax.agents import AgentConfig
+    from dmfd_jax.provenance import device_name
     from dmfd_jax.train import PROBE_ENVS, TrainConfig, get_demos, make_env, resolve_config
 
     visible = len(jax.devices())
@@ -140,7 +136,7 @@ def main(argv=None) -> list[dict]:
     base = rows[0]["seeds_per_s"] / rows[0]["num_devices"]
     records = []
     for r in rows:
-        rec = {"device": device_name(jax), "num_devices": r["num_devices"], "num_seeds": r["num_seeds"],
+        rec = {"device": device_name(), "num_devices": r["num_devices"], "num_seeds": r["num_seeds"],
                "env": a.env, "obs_mode": a.obs_mode, "seeds_per_s": round(r["seeds_per_s"], 2),
                "env_steps_per_s": round(r["env_steps_per_s"], 2),
                "scaling_efficiency": round(r["seeds_per_s"] / (r["num_devices"] * base), 3),
@@ -159,7 +155,7 @@ def main(argv=None) -> list[dict]:
         print(f"{r['num_devices']:>7} {r['num_seeds']:>5} {r['seeds_per_s']:>13.1f} {r['env_steps_per_s']:>13.1f} "
               f"{r['scaling_efficiency']:>10.3f}")
 
-    out = Path(a.out) if a.out else ROOT / "experiments" / "results" / f"bench_scaling_{device_name(jax)}.json"
+    out = Path(a.out) if a.out else ROOT / "experiments" / "results" / f"bench_scaling_{device_name()}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     old = json.loads(out.read_text()) if out.exists() else []
     key = lambda r: (r["env"], r["obs_mode"], r["num_devices"], r["num_seeds"])  # noqa: E731

@@ -70,13 +70,14 @@ def main(a: BenchArgs) -> dict:
         agent=AgentConfig(hidden_dim=a.hidden_dim, batch_size=a.batch_size, encoder=a.encoder,
                           compute_dtype=a.compute_dtype)))
     if a.env == "probe":
-        from dmfd_jax.agents.probe_env import make_probe
+        from dmfd_jax.tasks.probe import make_probe
 
         env, params = make_probe(a.num_envs, a.obs_mode, image_size=a.image_size)
     else:
         env, params = make_env(a.env, a.num_envs, a.obs_mode)
     demos, params = get_demos(cfg, env, params)
-    init_v, chunk_v, _ = jitted_train(cfg, env)
+    trainer = jitted_train(cfg, env)
+    init_v, chunk_v = trainer.init, trainer.train_chunk
     t0 = time.perf_counter()
     runner = init_v(seed_keys(cfg), params, demos)
     runner, m = chunk_v(runner, params)

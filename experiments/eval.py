@@ -40,7 +40,7 @@ class EvalArgs:
 def main(args: EvalArgs) -> dict:
     from dmfd_jax.agents.dmfd import make_agent
     from dmfd_jax.checkpoint import Checkpointer, CheckpointError
-    from dmfd_jax.logging import plot_learning_curve
+    from dmfd_jax.plots import plot_learning_curve
     from dmfd_jax.train import config_from_dict, episode_stats, evaluate_policy, make_env
 
     try:

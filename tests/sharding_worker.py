@@ -19,10 +19,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from test_train import probe_setup, small_config  # noqa: E402  (the same small probe settings)
+from helpers import probe_setup, small_config  # noqa: E402  (the same small probe settings)
 
 from dmfd_jax import parallel  # noqa: E402
 from dmfd_jax.checkpoint import Checkpointer, CheckpointError  # noqa: E402

@@ -17,7 +17,6 @@ from dmfd_jax import env as dmfd_env
 from dmfd_jax.demos import DatasetError
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +66,9 @@ def _train_cli(tmp_path, *args) -> tuple[subprocess.CompletedProcess, Path]:
 def test_cli_refuses_a_bad_dataset_before_creating_the_run_folder(rope, tmp_path):
     env, _, data = rope
     npz = _rewrite(data, tmp_path / "short", rewards=data.arrays["rewards"][:2])
-    from train import main
+    from helpers import load_script
+
+    main = load_script("train").main
 
     from dmfd_jax.train import TrainConfig
 
@@ -81,7 +82,7 @@ def test_cli_refuses_a_bad_dataset_before_creating_the_run_folder(rope, tmp_path
 
 
 def test_probe_npz_of_different_lengths(tmp_path):
-    from dmfd_jax.agents.probe_env import collect_demos, make_probe
+    from dmfd_jax.tasks.probe import collect_demos, make_probe
     from dmfd_jax.train import save_demos
 
     env, params = make_probe(4, "state")

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from dmfd_jax.agents import ALGOS, BASELINES, PRESETS, AgentConfig, losses, make_agent, resolve_agent_config
-from dmfd_jax.agents.probe_env import collect_demos, make_probe, rsi_bank_from_demos
 from dmfd_jax.buffer import Transition
 from dmfd_jax.env import Observation
+from dmfd_jax.tasks.probe import collect_demos, make_probe, rsi_bank_from_demos
 from dmfd_jax.train import TrainConfig, make_train, resolve_config
 
 

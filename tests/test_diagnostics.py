@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_train import probe_setup
+from helpers import probe_setup
 
 from dmfd_jax.agents import AgentConfig, losses
 from dmfd_jax.agents.networks import OBS_NORM_MIN_STD, Actor, set_state_norm

@@ -4,13 +4,11 @@ the floor, nothing inside a box, speeds within the clamp. experiments/fuzz.py ru
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
+from helpers import load_script
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-from fuzz import COUNTS, TASKS, fuzz_task  # noqa: E402
+_fuzz = load_script("fuzz")
+COUNTS, TASKS, fuzz_task = _fuzz.COUNTS, _fuzz.TASKS, _fuzz.fuzz_task
 
 
 @pytest.mark.parametrize("name", TASKS)

@@ -85,9 +85,10 @@ def test_sigkill_during_a_checkpoint_write_resumes_bitwise(uninterrupted, tmp_pa
 def test_corrupt_last_checkpoint_changes_nothing_and_names_the_valid_one(uninterrupted, tmp_path, capsys):
     import shutil
 
-    sys.path.insert(0, str(ROOT / "experiments"))
     import tyro
-    from train import main
+    from helpers import load_script
+
+    main = load_script("train").main
 
     from dmfd_jax.train import TrainConfig
 

@@ -155,11 +155,11 @@ def test_resolve_num_devices_errors(requested, seeds, available, msg):
 
 
 def test_cli_bad_num_devices_one_line_error(capsys):
-    from test_train import _load_script
+    from helpers import load_script
 
     n = len(jax.devices()) + 1
     with pytest.raises(SystemExit) as exc:
-        _load_script("train").main(TrainConfig(env="probe", num_seeds=n, num_devices=n))
+        load_script("train").main(TrainConfig(env="probe", num_seeds=n, num_devices=n))
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and f"num_devices={n} exceeds" in err and "\n" not in err

@@ -22,6 +22,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import load_script
 
 from dmfd_jax import ablations, table
 from dmfd_jax.agents.dmfd import ALGOS
@@ -31,6 +32,7 @@ from dmfd_jax.train import make_env, make_train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "tests", "fixtures", "sweep_records.json")
 PAPER_TEX = os.path.join(ROOT, "..", "shared", "paper", "dmfd_paper.tex")
+TABLE_I_TEX = os.path.join(ROOT, "tests", "fixtures", "paper_table_i.tex")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -111,11 +113,7 @@ def test_full_table_with_paper_entries():
 
 
 def test_table_cli_and_bad_records(tmp_path, capsys):
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    try:
-        import make_table
-    finally:
-        sys.path.pop(0)
+    make_table = load_script("make_table")
     md = make_table.main([FIXTURE, "--out", str(tmp_path / "t1")])
     assert (tmp_path / "t1.md").read_text() == md and (tmp_path / "t1.csv").exists()
     with pytest.raises(SystemExit) as e:
@@ -130,11 +128,20 @@ def test_table_cli_and_bad_records(tmp_path, capsys):
         table.table_rows([{"env": "probe", "obs_mode": "state", "method": "dmfd", "phat": [0.1, float("nan")]}])
 
 
+def _table_i_tex(tex: str) -> str:
+    return tex[tex.index(r"\begin{table*}"):tex.index(r"\end{table*}") + len(r"\end{table*}")]
+
+
 @pytest.mark.skipif(not os.path.exists(PAPER_TEX), reason="the paper's TeX is not next to the repository")
+def test_shipped_table_i_is_the_papers():
+    """tests/fixtures/paper_table_i.tex is Table I of the paper's source, verbatim."""
+    assert _table_i_tex(open(TABLE_I_TEX).read()) == _table_i_tex(open(PAPER_TEX).read())
+
+
 def test_paper_numbers_match_the_paper_tex():
-    """Our transcription of Table I against the numbers in the paper's source, cell by cell."""
-    tex = open(PAPER_TEX).read()
-    body = tex[tex.index(r"\begin{table*}"):tex.index(r"\end{table*}")]
+    """Our transcription of Table I against the numbers in the paper's source (its Table I, shipped with
+    the tests), cell by cell."""
+    body = _table_i_tex(open(TABLE_I_TEX).read())
     num = r"-?\d+\.\d+"
     blocks, cur = [], None
     for line in body.splitlines():
@@ -345,11 +352,7 @@ def test_cli_image_ablations_reach_the_trainer(tmp_path, cache_dir):
 
 
 def test_cli_bad_method_is_one_error_line(capsys):
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    try:
-        import sweep as sweep_cli
-    finally:
-        sys.path.pop(0)
+    sweep_cli = load_script("sweep")
     with pytest.raises(SystemExit) as e:
         sweep_cli.main(["--env", "probe", "--methods", "dmfd,nope"])
     err = capsys.readouterr().err

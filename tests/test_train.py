@@ -4,7 +4,6 @@ retrace guard, checkpoint errors, bad-settings errors and the CLI scripts."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import os
 import subprocess
@@ -15,30 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import load_script, probe_setup, small_config
 
 from dmfd_jax.agents import AgentConfig
-from dmfd_jax.agents.probe_env import collect_demos, make_probe, rsi_bank_from_demos
 from dmfd_jax.checkpoint import Checkpointer, CheckpointError
+from dmfd_jax.tasks.probe import make_probe
 from dmfd_jax.train import TrainConfig, evaluate_policy, make_train, resolve_config, rsi_mask, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def small_config(**kw) -> TrainConfig:
-    base = dict(env="probe", algo="dmfd", num_envs=4, total_env_steps=400, chunk_env_steps=200, num_seeds=2,
-                demo_episodes=16, buffer_capacity=3000, eval_every=0, eval_episodes=8, checkpoint_every=200,
-                progress=False, tensorboard=False, agent=AgentConfig(hidden_dim=64, batch_size=32))
-    base.update(kw)
-    return resolve_config(TrainConfig(**base))
-
-
-def probe_setup(c: TrainConfig, **env_kw):
-    env, params = make_probe(c.num_envs, c.obs_mode, **env_kw)
-    demos = None
-    if c.use_demos:
-        demos = collect_demos(env, params, jax.random.PRNGKey(1), c.demo_episodes)
-        params = rsi_bank_from_demos(env, demos)
-    return env, params, demos
 
 
 # ------------------------------------------------------------------------------------------------
@@ -55,7 +38,10 @@ def test_probe_env_contract():
     # reset_where replaces only finished envs
     done_ts = ts.replace(truncated=jnp.array([True, False, True]))
     s2, ts2 = env.reset_where(jax.random.PRNGKey(9), state, done_ts, params)
-    assert s2.t.tolist() == [0, 4, 0] and not bool(ts2.truncated.any() & False)
+    assert s2.t.tolist() == [0, 4, 0]
+    # the reset envs start afresh, env 1 keeps its own (not finished) timestep
+    assert ts2.truncated.tolist() == [False, False, False]
+    np.testing.assert_array_equal(ts2.obs.state[1], done_ts.obs.state[1])
     np.testing.assert_array_equal(s2.x[1], state.x[1])
     # RSI restarts from the bank (mid-episode time steps of demo states)
     s3, ts3 = env.reset_where(jax.random.PRNGKey(9), state, done_ts, params, jnp.array([True, True, False]))
@@ -118,17 +104,19 @@ def test_image_mode_runs():
 
 
 def test_retrace_guard():
-    """train_chunk is wrapped in chex.assert_max_traces(n=1): repeated chunks and a second run with the
-    same config reuse one compiled program."""
+    """train_chunk is wrapped in a retrace guard (max_traces, n=1): repeated chunks and a second run
+    handed the same trainer reuse one compiled program."""
     from dmfd_jax.train import jitted_train
 
     c = small_config(total_env_steps=600, checkpoint_every=0)
     env, params, demos = probe_setup(c)
+    trainer = jitted_train(c, env)
     for _ in range(2):
-        res = train(c, env, params, demos)
+        res = train(c, env, params, demos, trainer=trainer)
         assert res.chunks_done == 3
-    _, chunk_v, _ = jitted_train(c, env)
-    assert chunk_v._cache_size() == 1
+    assert trainer.train_chunk._cache_size() == 1
+    with pytest.raises(ValueError, match="another configuration"):
+        train(dataclasses.replace(c, rsi_prob=0.0), env, params, demos, trainer=trainer)
     fns = make_train(c, env, params, demos)
     guarded = jax.jit(chex.assert_max_traces(fns.train_chunk, n=1))
     runner = fns.init(jax.random.PRNGKey(0), params, demos)
@@ -187,11 +175,6 @@ def test_corrupted_checkpoints_give_clear_errors(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
-def _load_script(name):
-    spec = importlib.util.spec_from_file_location(f"exp_{name}", os.path.join(ROOT, "experiments", f"{name}.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.parametrize("kw,msg", [
@@ -202,7 +185,7 @@ def _load_script(name):
     (dict(num_envs=3, chunk_env_steps=200), "multiple of num_envs"),
 ])
 def test_bad_settings_one_line_error(kw, msg, capsys):
-    script = _load_script("train")
+    script = load_script("train")
     with pytest.raises(SystemExit) as exc:
         script.main(TrainConfig(**kw))
     assert exc.value.code == 2

@@ -21,24 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .env import Observation
-
-
-@struct.dataclass
-class Transition:
-    """One row (or a batch, with a leading axis) of experience.
-
-    obs, next_obs: :class:`Observation` (state [D] float32, image [H, W, 3] uint8 or None);
-    action [A] float32 in [-1, 1]; reward [] float32; terminated / truncated [] bool of the step
-    into ``next_obs`` (truncated = horizon reached); is_demo [] bool."""
-
-    obs: Observation
-    action: jnp.ndarray
-    reward: jnp.ndarray
-    next_obs: Observation
-    terminated: jnp.ndarray
-    truncated: jnp.ndarray
-    is_demo: jnp.ndarray
+from .types import Transition
 
 
 @struct.dataclass

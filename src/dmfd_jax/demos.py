@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .sim import Model
+from .stats import describe
 from .tasks.base import Demos, EnvParams, TaskEnv
 from .tasks.spec import digest, spec_hash
 
@@ -195,10 +196,10 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
 
 
 def summary(x) -> dict:
-    """mean, std, median and quartiles (the paper's evaluation statistics)."""
-    x = np.asarray(x, np.float64)
-    return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
-            "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+    """mean, std, median and quartiles (:func:`dmfd_jax.stats.describe`), the quartiles named p25 / p75
+    as the dataset manifests and experiments/results/experts.json store them."""
+    d = describe(x)
+    return {"mean": d["mean"], "std": d["std"], "median": d["median"], "p25": d["q25"], "p75": d["q75"]}
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The functional environment contract (gymnax/Jumanji style, batched over a leading env axis)
-and the registry ``make(name)``.
+and the registry ``make(name)``: the one environment factory.
 
 Contract (every array has a leading env axis E; ``num_envs`` is static):
 
@@ -19,61 +19,28 @@ Contract (every array has a leading env axis E; ``num_envs`` is static):
 * ``step`` never resets; ``reset_where`` replaces the environments whose episode ended by a
   fresh reset, or, where ``rsi_mask`` is set, by reference-state initialisation from demos.
 * Params are a pytree argument, so one compiled function serves every variant of a task.
+
+Every environment is made here: the tasks of ``envs/*.toml`` (:mod:`dmfd_jax.tasks`) and the
+test envs ``probe`` / ``probe_state`` (:mod:`dmfd_jax.tasks.probe`), registered on first use. The
+registry imports the tasks, never the reverse; the contract's types live in :mod:`dmfd_jax.types`
+(re-exported here).
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import functools
+from typing import Any
 
-import jax.numpy as jnp
-from flax import struct
+from .types import Env, Observation, TimeStep
 
-
-@struct.dataclass
-class Observation:
-    """state: [E, D] float32 reduced state; image: [E, H, W, 3] uint8 or None."""
-
-    state: jnp.ndarray
-    image: Any = None
-
-
-@struct.dataclass
-class TimeStep:
-    obs: Observation
-    reward: jnp.ndarray
-    terminated: jnp.ndarray
-    truncated: jnp.ndarray
-    info: dict
-
-    @property
-    def done(self) -> jnp.ndarray:
-        return self.terminated | self.truncated
-
-
-class Env(Protocol):
-    """What the trainer relies on. Implementations are frozen (hashable) dataclasses."""
-
-    num_envs: int
-    obs_mode: str  # "state" | "image"
-    action_dim: int
-    state_dim: int
-    horizon: int
-
-    def reset(self, key, params) -> tuple[Any, TimeStep]: ...
-
-    def step(self, key, state, action, params) -> tuple[Any, TimeStep]: ...
-
-    def reset_where(self, key, state, timestep: TimeStep, params, rsi_mask=None) -> tuple[Any, TimeStep]: ...
-
+TEST_ENVS = ("probe", "probe_state")
+"""The point-mass test envs (:mod:`dmfd_jax.tasks.probe`; probe_state has state observations only)."""
 
 _REGISTRY: dict[str, Any] = {}
 _ALIASES: dict[str, str] = {}
+_ERRORS: dict[str, Exception] = {}  # broken specs: make(name) raises the error naming the file and field
 _PROBLEM: list[str] = []  # why built-in environments are missing (e.g. DMFD_ENVS names no folder)
-
-
-def set_problem(message: str) -> None:
-    """Record why environments could not be registered; ``make`` of an unknown name says it."""
-    _PROBLEM[:] = [message]
+_LOADED: list[bool] = []
 
 
 def register(name: str, factory, aliases: tuple[str, ...] = ()) -> None:
@@ -88,22 +55,60 @@ def registered() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make(name: str, **kwargs):
-    """``(env, params)`` for a registered environment; unknown names list the valid ones."""
+def check_name(name: str) -> None:
+    """One-line ValueError for an unknown (or broken) environment name, without building anything
+    (a task's bank is costly)."""
     _load_builtin()
     key = _ALIASES.get(name, name)
+    if key in _ERRORS:
+        raise _ERRORS[key]
     if key not in _REGISTRY:
         if _PROBLEM:
             raise ValueError(_PROBLEM[0])
         valid = ", ".join(sorted(set(_REGISTRY) | set(_ALIASES)))
         raise ValueError(f"unknown environment {name!r}; valid names: {valid}")
-    return _REGISTRY[key](**kwargs)
+
+
+def make(name: str, num_envs: int | None = None, obs_mode: str | None = None, horizon: int | None = None,
+         **kwargs):
+    """``(env, params)`` for a registered environment; unknown names list the valid ones. ``num_envs``,
+    ``obs_mode`` and ``horizon`` left ``None`` take the factory's defaults; the rest goes to the factory
+    (the tasks': ``bank_size``, ``cache_dir``, ``backend``, ``overrides``, ``verbose``). One-line
+    ValueError for an unknown name, a horizon below 1 or an obs_mode the env does not have."""
+    check_name(name)
+    if horizon is not None and horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    given = dict(num_envs=num_envs, obs_mode=obs_mode, horizon=horizon)
+    env, params = _REGISTRY[_ALIASES.get(name, name)](**{k: v for k, v in given.items() if v is not None}, **kwargs)
+    modes = getattr(env, "obs_modes", None)
+    if obs_mode is not None and modes is not None and obs_mode not in modes:
+        raise ValueError(f"env {name!r} has no {obs_mode!r} observations (supported: {', '.join(modes)})")
+    return env, params
+
+
+def _broken(err: Exception, **_):
+    raise err
 
 
 def _load_builtin() -> None:
-    """Import the built-in tasks (they register themselves) on first use."""
-    try:
-        from . import tasks  # noqa: F401
-    except ImportError as err:  # pragma: no cover - only while tasks/ is absent
-        if "dmfd_jax.tasks" not in str(err):
-            raise
+    """Register the built-in environments on first use: the test envs, then every valid spec of
+    ``envs/`` (a broken one as its own error; a missing spec directory makes ``make`` say so)."""
+    if _LOADED:
+        return
+    _LOADED.append(True)
+    from . import tasks
+    from .tasks import probe
+
+    register(TEST_ENVS[0], probe.make_probe)
+    register(TEST_ENVS[1], functools.partial(probe.make_probe, obs_modes=("state",)))
+    for name, spec in tasks.specs().items():
+        register(name, functools.partial(tasks.make_from_spec, spec), aliases=spec.aliases)
+    for name, err in tasks.spec_errors().items():
+        register(name, functools.partial(_broken, err))
+        _ERRORS[name] = err
+    problem = tasks.spec_dir_problem()
+    if problem:
+        _PROBLEM[:] = [problem]
+
+
+__all__ = ["TEST_ENVS", "Env", "Observation", "TimeStep", "check_name", "make", "register", "registered"]

@@ -27,3 +27,23 @@ def command(argv: list[str] | None = None) -> str:
     """The command line that ran this process (``python script args``)."""
     args = sys.argv if argv is None else argv
     return " ".join(["python", *args])
+
+
+def device_name(slug: bool = True) -> str:
+    """``cpu``, or the first device's kind (``NVIDIA H100 80GB HBM3``; with ``slug`` spaces become ``_``, as
+    the results files' names have it)."""
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return "cpu"
+    return d.device_kind.replace(" ", "_") if slug else d.device_kind
+
+
+def device_info() -> dict:
+    """The backend and every visible device (what a sweep's results record)."""
+    import jax
+
+    devs = jax.devices()
+    return {"backend": jax.default_backend(), "device_kind": devs[0].device_kind, "count": len(devs),
+            "devices": [str(d) for d in devs], "jax": jax.__version__}

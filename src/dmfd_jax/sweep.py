@@ -40,15 +40,16 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from . import env as env_lib
 from . import train as train_lib
 from .ablations import ABLATIONS, PANELS, apply_ablation, expand
 from .agents.dmfd import ALGOS, AgentConfig, make_agent
 from .parallel import put_replicated, put_seeds
+from .provenance import device_info
 from .table import RESULTS_FILE, evaluation_records, pooled_stats, setting_label
 from .train import TrainConfig, config_to_dict, get_demos, make_env, num_chunks, repeat_demos, resolve_config
 
 FORMAT = "dmfd_jax.sweep/1"
-CURVE_KEY_OFFSET = 7919  # curve evaluation keys: fold_in(PRNGKey(seed + this), env_steps), split per seed
 FINAL_EVAL_SEED = 100  # final evaluation keys: split(PRNGKey(this + seed), num_seeds); 100: the reference's first
 
 # TrainConfig fields a sweep sets itself (SweepConfig has a field for them, or the sweep manages them).
@@ -160,8 +161,8 @@ def methods(s: SweepConfig) -> list[str]:
 def method_config(s: SweepConfig, method: str) -> TrainConfig:
     """The resolved TrainConfig of one method of the sweep (ValueError, one line, on a bad setting).
 
-    The sweep evaluates through train()'s checkpoint hook (see :class:`_EvalRecorder`) at
-    ``eval_every``; train() itself then evaluates only once, at the end."""
+    The sweep evaluates through train()'s ``on_eval`` callback (see :class:`_Curve`) at ``eval_every``,
+    and checkpoints at the same steps (a resumed sweep's curve then continues where its checkpoint is)."""
     check_overrides(s.overrides)
     train_kw = {k: v for k, v in s.overrides if not k.startswith("agent.")}
     agent_kw = {k[len("agent."):]: v for k, v in s.overrides if k.startswith("agent.")}
@@ -176,19 +177,12 @@ def method_config(s: SweepConfig, method: str) -> TrainConfig:
     if method in ABLATIONS:
         base = apply_ablation(base, method, s.demo_scale)
     c = resolve_config(base)
-    return dataclasses.replace(c, checkpoint_every=c.eval_every, eval_every=0)
+    return dataclasses.replace(c, checkpoint_every=c.eval_every)
 
 
 def check_env_name(name: str) -> None:
     """One-line ValueError for an unknown environment, without building it (a task's bank is costly)."""
-    if name in train_lib.PROBE_ENVS:
-        return
-    from .tasks import get_spec
-
-    try:
-        get_spec(name)
-    except ValueError as err:
-        raise ValueError(f"{err}, {', '.join(train_lib.PROBE_ENVS)}") from None
+    env_lib.check_name(name)
 
 
 def plan(s: SweepConfig) -> list[tuple[str, TrainConfig]]:
@@ -201,29 +195,22 @@ def plan(s: SweepConfig) -> list[tuple[str, TrainConfig]]:
     return [(m, method_config(s, m)) for m in methods(s)]
 
 
-def device_info() -> dict:
-    devs = jax.devices()
-    return {"backend": jax.default_backend(), "device_kind": devs[0].device_kind, "count": len(devs),
-            "devices": [str(d) for d in devs], "jax": jax.__version__}
-
-
 # ------------------------------------------------------------------------------------------------
-class _EvalRecorder:
-    """Takes the place of train()'s checkpointer: train() hands its checkpointer the runner state
-    at every ``checkpoint_every`` crossing and after the last chunk (``save(steps, runner, config,
-    policy=...)``), and that is where the sweep evaluates each seed per episode.
+class _Curve:
+    """The sweep's evaluations of one method, fed by train()'s ``on_eval`` callback (every
+    ``eval_every`` env steps and after the last chunk): each seed evaluated per episode on the
+    curve keys, and at the last step the final evaluation.
 
-    With ``inner`` (a :class:`dmfd_jax.checkpoint.Checkpointer`, when the sweep has an output folder)
-    every save is also a real checkpoint and the curve so far is written to ``curve_path``, so a sweep
-    cut off (a 10-minute GPU command, say) resumes where it stopped when run again with the same
-    settings; without it nothing is saved and ``latest_step`` says there is nothing to resume from."""
+    With ``curve_path`` (the sweep has an output folder, so train() also checkpoints at these steps)
+    the curve so far is written there, and a sweep cut off (a 10-minute GPU command, say) resumes where
+    its last checkpoint (``latest``) stopped when run again with the same settings."""
 
-    def __init__(self, curve_eval, final_eval, total_steps: int, inner=None, curve_path: str | None = None):
+    def __init__(self, curve_eval, final_eval, total_steps: int, latest: int | None = None,
+                 curve_path: str | None = None):
         self.curve_eval, self.final_eval, self.total_steps = curve_eval, final_eval, total_steps
-        self.inner, self.curve_path = inner, curve_path
+        self.curve_path = curve_path
         self.curve: list[dict] = []
         self.final: dict | None = None
-        latest = self.latest_step()
         if latest is not None and curve_path and os.path.exists(curve_path):
             with open(curve_path) as f:
                 saved = json.load(f)
@@ -231,23 +218,15 @@ class _EvalRecorder:
             if saved.get("final") and saved["final"]["env_steps"] == min(latest, total_steps) == total_steps:
                 self.final = saved["final"]
 
-    def __getattr__(self, name):  # restore, read_config, directory, ...: the real checkpointer's
-        inner = self.__dict__.get("inner")
-        if inner is None:
-            raise AttributeError(name)
-        return getattr(inner, name)
-
-    def latest_step(self):
-        return None if self.inner is None else self.inner.latest_step()
-
-    def save(self, step, state, config, policy=None) -> None:
+    def on_eval(self, step, runner) -> dict:
         step = int(step)
-        self.curve.append({"env_steps": step, "phat": self.curve_eval(state, step)})
+        phat = self.curve_eval(runner, step)
+        self.curve.append({"env_steps": step, "phat": phat})
         if step >= self.total_steps:
-            self.final = {"env_steps": step, "phat": self.final_eval(state)}
-        if self.inner is not None:
-            self.inner.save(step, state, config, policy=policy)
+            self.final = {"env_steps": step, "phat": self.final_eval(runner)}
+        if self.curve_path:
             _write(self.curve_path, {"curve": self.curve, "final": self.final})
+        return {"env_steps": step, "eval_mean": float(np.mean(phat))}  # train() logs it
 
 
 def _phat_lists(ev) -> list[list[float]]:
@@ -255,7 +234,9 @@ def _phat_lists(ev) -> list[list[float]]:
 
 
 def curve_keys(seed: int, step: int, num_seeds: int):
-    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed + CURVE_KEY_OFFSET), step), num_seeds)
+    """The curve's evaluation keys at ``step``: the same for every method (the trainer's key stream,
+    indexed by env step instead of chunk)."""
+    return train_lib.eval_key_split(seed, step, num_seeds)
 
 
 def final_keys(seed: int, num_seeds: int):
@@ -324,23 +305,22 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
             demos, params = demos_cache[dk]
             demos = repeat_demos(demos, c.demo_copies)
 
-        # train()'s own evaluation program (memoised) on the sweep's keys; inputs placed as train() places
-        # them (a differently placed argument would compile the program a second time)
-        _, _, curve_v = train_lib.jitted_train(c, env, curve_env)
-        _, _, final_v = train_lib.jitted_train(c, env, final_env)
-        mesh = train_lib.train_mesh(c)
+        # the trainer's own evaluation programs on the sweep's keys; inputs placed as train() places them
+        # (a differently placed argument would compile the program a second time)
+        trainer = train_lib.jitted_train(c, env, curve_env)
+        curve_v, final_v, mesh = trainer.evaluate, trainer.evaluator(final_env), trainer.mesh
         placed = put_replicated(params, mesh)
         ckpt = None
         if s.out_dir:  # real checkpoints: a sweep run again with the same settings resumes (train() checks)
             from .checkpoint import Checkpointer
 
             ckpt = Checkpointer(os.path.join(c.run_dir, "checkpoints"), max_to_keep=c.keep_checkpoints)
-        recorder = _EvalRecorder(
+        recorder = _Curve(
             curve_eval=lambda r, step, c=c, f=curve_v, p=placed, m=mesh: _phat_lists(
                 f(r, put_seeds(curve_keys(c.seed, step, c.num_seeds), m), p)),
             final_eval=lambda r, c=c, f=final_v, p=placed, m=mesh: _phat_lists(
                 f(r, put_seeds(final_keys(c.seed, c.num_seeds), m), p)),
-            total_steps=num_chunks(c) * c.chunk_env_steps, inner=ckpt,
+            total_steps=num_chunks(c) * c.chunk_env_steps, latest=None if ckpt is None else ckpt.latest_step(),
             curve_path=os.path.join(c.run_dir, "curve.json") if ckpt is not None else None)
         log(f"[sweep] {name}: {c.algo}, {c.num_seeds} seeds x {recorder.total_steps} env steps on {c.env} "
             f"({c.obs_mode})")
@@ -350,7 +330,8 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
 
             logger = Logger(c.run_dir, progress=s.progress, tensorboard=False, console=False)
         try:
-            out = train_lib.train(c, env, params, demos, eval_env=curve_env, logger=logger, checkpointer=recorder)
+            out = train_lib.train(c, env, params, demos, eval_env=curve_env, logger=logger, checkpointer=ckpt,
+                                  trainer=trainer, on_eval=recorder.on_eval)
             if recorder.final is None:  # finished before (resumed at the end): evaluate the restored policies
                 recorder.final = {"env_steps": recorder.total_steps, "phat": recorder.final_eval(out.runner)}
         finally:

@@ -22,6 +22,8 @@ import os
 
 import numpy as np
 
+from .stats import describe
+
 # ------------------------------------------------------------------------------------------------
 # The paper's numbers. Source: DMfD paper, Table I ("End of training performance comparison",
 # label tab:sota-comparisons-all in /work/shared/paper/dmfd_paper.tex; summarised in
@@ -149,13 +151,9 @@ class Row:
 
 
 def pooled_stats(values) -> dict:
-    """mean, std (population, as numpy's default), q25, median, q75 of the pooled values."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    if v.size == 0:
-        raise ValueError("no p_hat values to summarise")
-    q25, med, q75 = np.percentile(v, [25, 50, 75])
-    return {"mean": float(v.mean()), "std": float(v.std()), "q25": float(q25), "median": float(med),
-            "q75": float(q75)}
+    """mean, std, q25, median, q75 of the pooled values (:func:`dmfd_jax.stats.describe` without n)."""
+    d = describe(values)
+    return {k: d[k] for k in ("mean", "std", "q25", "median", "q75")}
 
 
 def check_record(r: dict) -> None:

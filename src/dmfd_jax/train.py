@@ -9,8 +9,10 @@
 
 Env params and demos are explicit arguments (not closures), so large arrays (RSI banks, demo
 images) are never baked into the compiled program as constants; ``in_axes=None`` shares them across
-seeds. :func:`train` is the outer Python loop; :func:`jitted_train` splits the seed axis over
-``num_devices`` devices (:mod:`dmfd_jax.parallel`: each device runs the vmap above on its seeds).
+seeds. :func:`jitted_train` returns a :class:`Trainer` that owns those programs, jitted once, with the
+seed axis split over ``num_devices`` devices (:mod:`dmfd_jax.parallel`: each device runs the vmap above
+on its seeds); :func:`train` is the outer Python loop over them, with ``progress_fn`` / ``on_eval``
+callbacks. The configuration and its resolution are :mod:`dmfd_jax.config` (re-exported here).
 
 One *iteration* = every one of ``num_envs`` envs takes one step (the transitions go to the buffer,
 finished envs are reset, with RSI where a Bernoulli(rsi_prob) draw says so), then
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from typing import Any, NamedTuple
 
@@ -32,298 +33,30 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from . import env as env_lib
 from .agents import losses
-from .agents.dmfd import (
-    ALGOS,
-    AgentConfig,
-    AgentState,
-    agent_augments,
-    check_agent_config,
-    make_agent,
-    resolve_agent_config,
+from .agents.dmfd import ALGOS, AgentState, agent_augments, make_agent
+from .buffer import BufferState, make_buffer
+from .config import (  # noqa: F401  (re-exported: the config's names were train's before config.py)
+    CPU_BUDGET,
+    CPU_BUDGET_PER_ENV,
+    CPU_LEARNING,
+    PROBE_ENVS,
+    RESUMABLE_FIELDS,
+    TrainConfig,
+    apply_budget,
+    apply_budget_agent,
+    budget_values,
+    check_config,
+    config_from_dict,
+    config_to_dict,
+    num_chunks,
+    resolve_budget,
+    resolve_config,
 )
-from .buffer import BufferState, Transition, make_buffer
-from .env import TimeStep
 from .parallel import put_replicated, put_seeds, resolve_num_devices, seed_mesh, seed_sharding, vmap_seeds
-
-PROBE_ENVS = ("probe", "probe_state")  # accepted until the real tasks land (probe_state: state-only)
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """DMfD / AWAC / SAC / SAC-LfD training run (defaults: the paper's protocol).
-    Fields left ``None`` take the ALGO preset's or the observation mode's value."""
-
-    env: str = "probe"
-    """Environment name (dmfd_jax.env.make lists the valid ones; 'probe' / 'probe_state' are test envs)."""
-    budget: str = "auto"
-    """'paper' (the paper's protocol: 3M state / 1M image steps, 8000 demos, 1024-wide nets), 'cpu' (a
-    run that finishes in minutes on 2 CPU cores: 256-wide nets, few demos and steps; see CPU_BUDGET), or
-    'auto' (paper on a GPU, cpu otherwise). Fields set explicitly win over the budget."""
-    algo: str = "dmfd"
-    """Algorithm preset: dmfd, awac, sac, sac_lfd, bc, sac_bc, sac_drq or sac_curl (dmfd_jax.agents.dmfd.ALGOS)."""
-    obs_mode: str = "state"
-    """Observation mode: 'state' (reduced state) or 'image' (actor: image; critics: image + state)."""
-    total_env_steps: int | None = None
-    """Env steps per seed (None: 3M state, 1M image as in the paper). Rounded up to whole chunks."""
-    num_envs: int = 50
-    """Parallel envs; every iteration steps each once, then does updates_per_step * num_envs updates."""
-    updates_per_step: float = 1.0
-    """Gradient updates per env step (UTD ratio; the reference does 1)."""
-    chunk_env_steps: int = 5000
-    """Env steps per jitted chunk (per seed); logging, evaluation and checkpoints happen between chunks."""
-    num_seeds: int = 1
-    """Independent seeds trained in one vmapped program."""
-    num_devices: int | None = None
-    """Devices the seeds are split over, num_seeds / num_devices each (None: every visible device,
-    reduced to the largest count that divides num_seeds). A resumed run must use the same count."""
-    seed: int = 0
-    """Base random seed (seed i of the run uses split(PRNGKey(seed), num_seeds)[i])."""
-    horizon: int | None = None
-    """Episode horizon passed to the env factory (None: the env's default, 75 in the paper)."""
-    rsi_prob: float | None = None
-    """Probability that a finished training episode restarts by RSI (None: preset; dmfd 0.2 state / 0.3 image)."""
-    use_demos: bool | None = None
-    """Pre-fill the buffer with demonstrations (None: preset; all but sac)."""
-    demo_episodes: int | None = None
-    """Expert episodes to generate when no demos_path is given (None: 8000 as the paper, or the budget's)."""
-    demo_noise: float | None = None
-    """DART noise of the generated demos: std of the Gaussian added to the expert's executed picker moves,
-    spread from 0 to this over each batch (None: the budget's; the paper's demos are noise-free, 0)."""
-    reward_norm: bool | None = None
-    """Divide every reward (demos and online) by the demo transitions' mean |reward|, so returns are O(1)
-    and the critic fits within a short run (None: the budget's; the paper keeps the raw x50 rewards). Needs
-    demos; p_hat is unchanged."""
-    offline_updates: int | None = None
-    """Gradient updates of the agent's own loss on the demo rows alone before the first env step (AWAC's
-    offline phase; None: the budget's; the paper has none, 0)."""
-    demo_copies: int = 1
-    """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
-    demos_path: str | None = None
-    """An .npz of demonstration transitions (dmfd_jax.train.save_demos format) instead of generating them."""
-    buffer_capacity: int | None = None
-    """Replay capacity in transitions (None: the preset's, else 2M state, 600k image as in the reference)."""
-    random_steps: int | None = None
-    """First env steps (per seed) taken with uniformly random actions (None: preset; SAC baselines 1,000)."""
-    protect_demos: bool = False
-    """Never overwrite demo rows (the reference's FIFO overwrites them, oldest first)."""
-    crop_pad: int = 2
-    """Random-shift augmentation of images at sample time: replicate-pad by this and crop back (0 = off)."""
-    per_sample_crop: bool = False
-    """One crop offset per sample instead of one per batch (the reference: one per batch)."""
-    eval_every: int = 10_000
-    """Evaluate (deterministic actions, p_hat at the horizon) every this many env steps (0 = only at the end)."""
-    eval_episodes: int = 10
-    """Episodes per seed in each evaluation (the reference validates on 10)."""
-    checkpoint_every: int = 100_000
-    """Checkpoint every this many env steps (0 = only at the end)."""
-    keep_checkpoints: int = 3
-    """Checkpoints kept (older ones are deleted)."""
-    run_dir: str | None = None
-    """Output folder for logs, checkpoints and plots (None: runs/<env>_<obs_mode>_<algo>_seed<seed>)."""
-    resume: bool = True
-    """Resume from the last checkpoint in run_dir when there is one."""
-    progress: bool = True
-    """Show a progress bar with rate and ETA."""
-    tensorboard: bool = True
-    """Write TensorBoard events when tensorboardX is installed."""
-    gif: bool = True
-    """experiments/train.py: write final_policy.gif (seed 0's final policy, 256 px from the task camera)."""
-    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
-    """Agent hyper-parameters."""
-
-
-# Fields that may change between a run and its resumption (they do not shape the runner state).
-# num_devices is NOT one, although each seed runs the same ops on the same keys whatever the split:
-# a device's vmap batches num_seeds / num_devices seeds, and XLA reduces and fuses a batch of 1, 2
-# or 4 differently (measured on CPU, tests/test_sharding.py: after 200 env steps the parameters agree
-# to ~1e-7 relative, the Adam moments to ~1e-6; training amplifies that). A resume keeps the device
-# count, so it continues bit for bit (train() says so in one line when the count differs; the
-# Checkpointer itself can restore onto any mesh).
-RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
-                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes", "gif")
-
-
-# Valid placeholder values of the resumable fields (the memo key of the compiled programs ignores them).
-_NEUTRAL = dict(total_env_steps=1, eval_every=0, eval_episodes=1, checkpoint_every=0, keep_checkpoints=1,
-                run_dir="", resume=False, progress=False, tensorboard=False, demos_path=None, demo_episodes=0,
-                gif=False)
-assert set(_NEUTRAL) == set(RESUMABLE_FIELDS)
-# The compiled programs' memo ignores the resumable fields except the demo ones: the number of demo
-# episodes sets the shape of the RSI bank in ``params``, so another count is another program (sharing
-# the memo entry would retrace the chunk and trip its guard).
-_MEMO_NEUTRAL = {k: v for k, v in _NEUTRAL.items() if k not in ("demo_episodes", "demos_path")}
-
-
-# The 'cpu' budget: a run that finishes within 15 minutes on a 2-core machine (`make train` there), so the
-# learning has to come from the demonstrations. What differs from the paper, and why:
-# * demo_noise (DART): one start state and a deterministic expert give one trajectory; noisy executions
-#   with the expert steering back show the policy how to recover from its own small errors;
-# * offline_updates (AWAC's offline phase): the agent's own loss on the demos before the first env step,
-#   because the cloth simulates only a few env steps per second on a CPU;
-# * reward_norm: the x50 rewards put Q in the thousands; scaled to O(1) the critic fits in a short run;
-# * agent: 256-wide relu networks (the public code's state activation), standardised states (obs_norm),
-#   learning rate 1e-3 - applied only where the ALGO preset sets nothing (baselines keep their settings).
-# The figures these give are in experiments/results/learning_cpu.json (experiments/learning_check.py).
-# Only fields left at None (or, for the agent and the loop sizes, at their defaults) are filled from it.
-CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, eval_every=500,
-                  chunk_env_steps=500, num_envs=10, agent=dict(hidden_dim=256))
-# The learning knobs, for the paper's tasks (the probe env's tests check the paper's algorithm itself).
-CPU_LEARNING = dict(demo_noise=0.0, offline_updates=2_000, reward_norm=True,
-                    agent=dict(obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
-_CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=20, demo_noise=0.05,
-                       offline_updates=10_000, eval_every=0)
-# The rope simulates far faster than the cloth on a CPU, so its CPU run can be longer.
-CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
-                                              chunk_env_steps=2_000),
-                      "cloth_fold_diag": _CPU_CLOTH_DIAG, "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG,
-                      "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
-
-
-def budget_values(config: TrainConfig) -> dict:
-    """The resolved budget's values for this env ({} for the paper's budget)."""
-    if resolve_budget(config.budget) == "paper":
-        return {}
-    learning = {} if config.env in PROBE_ENVS else CPU_LEARNING
-    return {**CPU_BUDGET, **learning, **CPU_BUDGET_PER_ENV.get(config.env, {}),
-            "agent": {**CPU_BUDGET["agent"], **learning.get("agent", {})}}
-
-
-def resolve_budget(budget: str) -> str:
-    if budget not in ("auto", "paper", "cpu"):
-        raise ValueError(f"budget must be 'auto', 'paper' or 'cpu', got {budget!r}")
-    if budget == "auto":
-        return "paper" if jax.default_backend() == "gpu" else "cpu"
-    return budget
-
-
-def apply_budget(config: TrainConfig) -> TrainConfig:
-    """Fill the budget's values into fields the user left unset (None, or at their paper default)."""
-    budget = resolve_budget(config.budget)
-    if budget == "paper":
-        return dataclasses.replace(config, budget=budget)
-    image = config.obs_mode == "image"
-    b = budget_values(config)
-    fill: dict[str, Any] = {"budget": budget}
-    if config.total_env_steps is None:
-        fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
-    for name in ("demo_episodes", "demo_noise"):
-        if getattr(config, name) is None and name in b:
-            fill[name] = b[name]
-    # the offline phase and the reward scale come from the demos: only where the method has demos
-    preset = ALGOS.get(config.algo, ALGOS["dmfd"])  # an unknown ALGO is reported by resolve_config
-    uses_demos = config.use_demos if config.use_demos is not None else preset.use_demos
-    if config.reward_norm is None and "reward_norm" in b:
-        fill["reward_norm"] = b["reward_norm"] and uses_demos
-    if config.offline_updates is None and "offline_updates" in b:
-        fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
-    defaults = TrainConfig()
-    for name in ("eval_every", "chunk_env_steps", "num_envs"):
-        if getattr(config, name) == getattr(defaults, name):
-            fill[name] = b[name]
-    return dataclasses.replace(config, **fill)
-
-
-def apply_budget_agent(agent: AgentConfig, config: TrainConfig) -> AgentConfig:
-    """The budget's agent values, after the ALGO preset: only fields still at their AgentConfig default that
-    the preset does not set (so the baselines keep their published widths and learning rates)."""
-    values = budget_values(config).get("agent", {})
-    preset = ALGOS[config.algo]
-    per_env = {k for prefix, extra in preset.per_env.items() if config.env.startswith(prefix) for k in extra}
-    defaults = AgentConfig()
-    fill = {k: v for k, v in values.items()
-            if getattr(agent, k) == getattr(defaults, k) and k not in preset.agent and k not in per_env}
-    return dataclasses.replace(agent, **fill)
-
-
-def resolve_config(config: TrainConfig) -> TrainConfig:
-    """Validate names and fill every ``None`` from the budget, the ALGO preset and the observation
-    mode. Raises ValueError with one line on a bad setting (before anything is compiled)."""
-    config = apply_budget(config)
-    if config.num_seeds < 1:  # before the device count is resolved from it
-        raise ValueError(f"num_seeds must be > 0, got {config.num_seeds}")
-    if config.algo not in ALGOS:
-        raise ValueError(f"unknown ALGO {config.algo!r}; valid: {', '.join(ALGOS)}")
-    if config.obs_mode not in ("state", "image"):
-        raise ValueError(f"obs_mode must be 'state' or 'image', got {config.obs_mode!r}")
-    preset = ALGOS[config.algo]
-    image = config.obs_mode == "image"
-    if preset.image_only and not image:
-        raise ValueError(f"ALGO {config.algo!r} is an image method: it needs obs_mode 'image'")
-    fill: dict[str, Any] = {}
-    if preset.demo_only:  # BC samples the demo rows only: keep them at the front of the buffer
-        fill["protect_demos"] = True
-    if config.total_env_steps is None:
-        fill["total_env_steps"] = 1_000_000 if image else 3_000_000
-    if config.rsi_prob is None:
-        fill["rsi_prob"] = (0.3 if image else 0.2) if preset.rsi else 0.0
-    if config.use_demos is None:
-        fill["use_demos"] = preset.use_demos
-    if config.buffer_capacity is None:
-        fill["buffer_capacity"] = preset.train.get("buffer_capacity", 600_000 if image else 2_000_000)
-    if config.random_steps is None:
-        fill["random_steps"] = preset.train.get("random_steps", 0)
-    if config.demo_episodes is None:
-        fill["demo_episodes"] = 8000
-    if config.demo_noise is None:
-        fill["demo_noise"] = 0.0
-    if config.offline_updates is None:
-        fill["offline_updates"] = 0
-    if config.reward_norm is None:
-        fill["reward_norm"] = False
-    if config.run_dir is None:
-        fill["run_dir"] = f"runs/{config.env}_{config.obs_mode}_{config.algo}_seed{config.seed}"
-    fill["agent"] = apply_budget_agent(resolve_agent_config(config.agent, config.algo, config.env), config)
-    fill["num_devices"] = resolve_num_devices(config.num_devices, config.num_seeds)
-    c = dataclasses.replace(config, **fill)
-    check_config(c)
-    return c
-
-
-def check_config(c: TrainConfig) -> None:
-    if c.total_env_steps <= 0:
-        raise ValueError(f"total_env_steps must be > 0, got {c.total_env_steps}")
-    for name in ("num_envs", "num_seeds", "chunk_env_steps", "buffer_capacity", "eval_episodes",
-                 "keep_checkpoints", "demo_copies"):
-        if getattr(c, name) <= 0:
-            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
-    for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes", "random_steps", "offline_updates"):
-        if getattr(c, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
-    if c.chunk_env_steps % c.num_envs:
-        raise ValueError(f"chunk_env_steps ({c.chunk_env_steps}) must be a multiple of num_envs ({c.num_envs})")
-    u = c.updates_per_step * c.num_envs
-    if c.updates_per_step < 0 or abs(u - round(u)) > 1e-9:
-        raise ValueError(f"updates_per_step * num_envs must be a non-negative integer, got {u}")
-    if not 0.0 <= c.demo_noise <= 1.0:
-        raise ValueError(f"demo_noise must be in [0, 1] (a std of the normalised action), got {c.demo_noise}")
-    if c.reward_norm and not c.use_demos:
-        raise ValueError("reward_norm takes its scale from the demos: it needs use_demos")
-    if c.offline_updates > 0 and not c.use_demos:
-        raise ValueError("offline_updates train on the demo rows: they need use_demos")
-    if not 0.0 <= c.rsi_prob <= 1.0:
-        raise ValueError(f"rsi_prob must be in [0, 1], got {c.rsi_prob}")
-    if c.rsi_prob > 0 and not c.use_demos:
-        raise ValueError("RSI (rsi_prob > 0) restarts from demo states: it needs use_demos")
-    if (ALGOS[c.algo].demo_only or c.agent.bc_pretrain_steps > 0) and not c.use_demos:
-        raise ValueError(f"ALGO {c.algo!r} learns from demonstrations: it needs use_demos")
-    if c.num_devices is not None:  # None: resolved where the programs are built (train_mesh)
-        resolve_num_devices(c.num_devices, c.num_seeds)
-    check_agent_config(c.agent)
-
-
-def num_chunks(c: TrainConfig) -> int:
-    return math.ceil(c.total_env_steps / c.chunk_env_steps)
-
-
-def config_to_dict(c: TrainConfig) -> dict:
-    return dataclasses.asdict(c)
-
-
-def config_from_dict(d: dict) -> TrainConfig:
-    d = dict(d)
-    agent = AgentConfig(**d.pop("agent"))
-    return TrainConfig(agent=agent, **d)
+from .stats import describe as episode_stats  # noqa: F401  (re-exported: experiments/eval.py)
+from .types import Observation, TimeStep, Transition
 
 
 # ------------------------------------------------------------------------------------------------
@@ -583,17 +316,19 @@ def seed_keys(config: TrainConfig) -> jnp.ndarray:
     return jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
 
 
+EVAL_KEY_OFFSET = 7919
+"""Evaluation keys come from PRNGKey(seed + this): a stream apart from training's PRNGKey(seed)."""
+
+
+def eval_key_split(seed: int, index: int, num_seeds: int) -> jnp.ndarray:
+    """[num_seeds] evaluation keys that depend only on (seed, index): evaluating never perturbs training.
+    The trainer's index is the chunk (:func:`eval_keys`), the sweep's curve the env step."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), index), num_seeds)
+
+
 def eval_keys(config: TrainConfig, chunk: int) -> jnp.ndarray:
-    """Evaluation keys depend only on (seed, chunk): evaluating never perturbs training."""
-    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed + 7919), chunk), config.num_seeds)
-
-
-def episode_stats(values) -> dict:
-    """mean, std, median and quartiles of a set of p_hat values (the paper's protocol)."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    q25, med, q75 = np.percentile(v, [25, 50, 75])
-    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(med), "q25": float(q25),
-            "q75": float(q75), "n": int(v.size)}
+    """The trainer's evaluation keys after ``chunk``."""
+    return eval_key_split(config.seed, chunk, config.num_seeds)
 
 
 class TrainResult(NamedTuple):
@@ -603,27 +338,59 @@ class TrainResult(NamedTuple):
     metrics: dict  # the last chunk's train metrics (mean over seeds)
 
 
-def jitted_train(config: TrainConfig, env, eval_env=None):
-    """``(init, train_chunk, evaluate)`` jitted and vmapped over seeds:
+# The resumable fields but the demo ones shape no program: the number of demo episodes sets the shape of
+# the RSI bank in ``params``, so another count needs another trainer (it would retrace the chunk).
+_PROGRAM_FREE_FIELDS = tuple(f for f in RESUMABLE_FIELDS if f not in ("demo_episodes", "demos_path"))
+
+
+class Trainer:
+    """The compiled programs of one training configuration, owned by this object (nothing is memoised
+    at module level: build one trainer and hand it to every :func:`train` call that should share the
+    programs, e.g. a run and its resumption):
 
     * ``init(seed_keys [S, 2], params, demos) -> runner [S, ...]``
     * ``train_chunk(runner, params) -> (runner, metrics [S])`` (donates ``runner``)
-    * ``evaluate(runner, eval_keys [S, 2], params) -> {p_hat, return} [S, E_eval]``
+    * ``evaluate(runner, eval_keys [S, 2], params) -> {p_hat, return} [S, E_eval]`` on ``eval_env``
+      (:meth:`evaluator` gives the same program for another eval env)
 
-    The seed axis is split over :func:`train_mesh` (``config.num_devices``): each device runs the
-    vmap on its ``S / num_devices`` seeds (:func:`dmfd_jax.parallel.vmap_seeds`), and every output
-    stays split that way. Host arrays and uncommitted device arrays are moved by jit; arrays committed
-    to other devices are jit's "incompatible devices" error, so :func:`train` places everything once
-    up front (:func:`dmfd_jax.parallel.put_seeds`, :func:`~dmfd_jax.parallel.put_replicated`).
+    The seed axis is split over :attr:`mesh` (``config.num_devices``): each device runs the vmap on
+    its ``S / num_devices`` seeds (:func:`dmfd_jax.parallel.vmap_seeds`), and every output stays split
+    that way. Host arrays and uncommitted device arrays are moved by jit; arrays committed to other
+    devices are jit's "incompatible devices" error, so :func:`train` places everything once up front
+    (:func:`dmfd_jax.parallel.put_seeds`, :func:`~dmfd_jax.parallel.put_replicated`). ``train_chunk``
+    carries a retrace guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it
+    would recompile the whole chunk; another demo count, hence RSI-bank shape, needs another trainer)."""
 
-    Memoised on (config without its resumable fields but the demo ones, env[, eval_env], device count): a resumed or
-    repeated run in the same process reuses the compiled programs. ``train_chunk`` carries a retrace
-    guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it would recompile
-    the whole chunk)."""
-    key = dataclasses.replace(config, **_MEMO_NEUTRAL,
-                              num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
-    init_v, chunk_v = _jitted_init_chunk(key, env)
-    return init_v, chunk_v, _jitted_eval(key, env, eval_env)
+    def __init__(self, config: TrainConfig, env, eval_env=None):
+        self.config = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices,
+                                                                                  config.num_seeds))
+        self.env, self.eval_env = env, eval_env
+        self.mesh = seed_mesh(self.config.num_devices)
+        fns = make_train(self.config, env, None, None, None, check=False)
+        self.init = jax.jit(vmap_seeds(fns.init, self.mesh, in_axes=(0, None, None)))
+        chunk = max_traces(fns.train_chunk, n=1)
+        self.train_chunk = jax.jit(vmap_seeds(chunk, self.mesh, in_axes=(0, None)), donate_argnums=0)
+        self._evaluators: dict = {}
+        self.evaluate = self.evaluator(eval_env)
+
+    def evaluator(self, eval_env=None):
+        """The jitted, seed-vmapped ``evaluate`` on ``eval_env`` (None: the training env), built once per env."""
+        if eval_env not in self._evaluators:
+            fns = make_train(self.config, self.env, None, None, eval_env, check=False)
+            self._evaluators[eval_env] = jax.jit(vmap_seeds(fns.evaluate, self.mesh, in_axes=(0, 0, None)))
+        return self._evaluators[eval_env]
+
+    def serves(self, config: TrainConfig, env, eval_env=None) -> bool:
+        """Whether these programs are the ones ``config`` on ``env`` needs (the resumable fields aside)."""
+        def key(c: TrainConfig) -> dict:
+            c = dataclasses.replace(c, num_devices=resolve_num_devices(c.num_devices, c.num_seeds))
+            return {k: v for k, v in config_to_dict(c).items() if k not in _PROGRAM_FREE_FIELDS}
+        return env == self.env and eval_env == self.eval_env and key(config) == key(self.config)
+
+
+def jitted_train(config: TrainConfig, env, eval_env=None) -> Trainer:
+    """A new :class:`Trainer` (its programs compile on first call)."""
+    return Trainer(config, env, eval_env)
 
 
 def train_mesh(config: TrainConfig):
@@ -648,22 +415,6 @@ def max_traces(fn, n: int = 1):
         return fn(*args, **kwargs)
 
     return guarded
-
-
-@functools.lru_cache(maxsize=8)
-def _jitted_init_chunk(config: TrainConfig, env):
-    fns = make_train(config, env, None, None, None, check=False)
-    mesh = seed_mesh(config.num_devices)
-    init_v = jax.jit(vmap_seeds(fns.init, mesh, in_axes=(0, None, None)))
-    chunk = max_traces(fns.train_chunk, n=1)
-    chunk_v = jax.jit(vmap_seeds(chunk, mesh, in_axes=(0, None)), donate_argnums=0)
-    return init_v, chunk_v
-
-
-@functools.lru_cache(maxsize=8)
-def _jitted_eval(config: TrainConfig, env, eval_env):
-    fns = make_train(config, env, None, None, eval_env, check=False)
-    return jax.jit(vmap_seeds(fns.evaluate, seed_mesh(config.num_devices), in_axes=(0, 0, None)))
 
 
 def _host_scalars(tree) -> dict:
@@ -715,15 +466,27 @@ def _crossed(prev_steps: int, steps: int, every: int) -> bool:
 
 
 def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_env=None, logger=None,
-          checkpointer=None, stop_after_chunks: int | None = None) -> TrainResult:
+          checkpointer=None, stop_after_chunks: int | None = None, trainer: Trainer | None = None,
+          progress_fn=None, on_eval=None) -> TrainResult:
     """The outer loop: init (or resume), then chunks; between chunks log, evaluate and checkpoint.
-    ``stop_after_chunks`` stops early (as an interruption would; used by the resume test)."""
+
+    * ``trainer``: the compiled programs to use (:func:`jitted_train`; None: new ones). Runs that hand
+      the same trainer share its programs (a run and its resumption in one process compile once).
+    * ``progress_fn(env_steps, metrics)`` after every chunk, with its train metrics (mean over seeds).
+    * ``on_eval(env_steps, runner) -> dict | None`` replaces the built-in evaluation at the evaluation
+      points (every ``eval_every`` env steps and after the last chunk): the dict it returns, if any, is
+      logged and goes to the history. The built-in one runs ``eval_env`` from ``eval_keys(config, chunk)``.
+    * ``stop_after_chunks`` stops early (as an interruption would; used by the resume test)."""
     # the device count actually used goes into the checkpoints' config (a resume must keep it)
     c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
     demos_arg = demos if c.use_demos else None
     make_train(c, env, params, demos_arg, eval_env)  # checks (cheap, before anything compiles)
-    init_v, chunk_v, eval_v = jitted_train(c, env, eval_env)
-    mesh = train_mesh(c)
+    if trainer is None:
+        trainer = jitted_train(c, env, eval_env)
+    elif not trainer.serves(c, env, eval_env):
+        raise ValueError("train(): the trainer was built for another configuration, env or eval env")
+    init_v, chunk_v, eval_v = trainer.init, trainer.train_chunk, trainer.evaluate
+    mesh = trainer.mesh
     # Params placed once on the mesh: a host (or device-0) array would otherwise be copied to every
     # device at each chunk. Seed keys are split like the runner state they seed. Demos only feed
     # init: copied to the devices for that call alone (they can be GBs of images; the buffers keep them).
@@ -764,17 +527,23 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
         m["updates_per_s"] = c.chunk_env_steps * c.updates_per_step * c.num_seeds / dt
         last = chunks_done == total_chunks
         if _crossed(prev, steps, c.eval_every) or last:
-            ev = jax.device_get(eval_v(runner, put_seeds(eval_keys(c, chunk), mesh), params))
-            phat = np.asarray(ev["normalized_performance"])  # [seeds, episodes]
-            rec = {"env_steps": steps, **{f"eval_{k}": v for k, v in episode_stats(phat).items()},
-                   "eval_return": float(np.mean(ev["return"])),
-                   "eval_seed_means": [float(x) for x in phat.mean(axis=1)]}
-            history.append(rec)
-            if logger is not None:
-                logger.log(steps, rec, kind="eval")
+            if on_eval is None:
+                ev = jax.device_get(eval_v(runner, put_seeds(eval_keys(c, chunk), mesh), params))
+                phat = np.asarray(ev["normalized_performance"])  # [seeds, episodes]
+                rec = {"env_steps": steps, **{f"eval_{k}": v for k, v in episode_stats(phat).items()},
+                       "eval_return": float(np.mean(ev["return"])),
+                       "eval_seed_means": [float(x) for x in phat.mean(axis=1)]}
+            else:
+                rec = on_eval(steps, runner)
+            if rec is not None:
+                history.append(rec)
+                if logger is not None:
+                    logger.log(steps, rec, kind="eval")
         if logger is not None:
             logger.log(steps, m, kind="train")
             logger.advance(c.chunk_env_steps, m)
+        if progress_fn is not None:
+            progress_fn(steps, m)
         if checkpointer is not None and (_crossed(prev, steps, c.checkpoint_every) or last):
             checkpointer.save(steps, runner, config_to_dict(c), policy=runner.agent.actor_params)
     if logger is not None:
@@ -801,8 +570,6 @@ def load_demos(path: str) -> Transition:
     incomplete file (:func:`check_demos` then checks its contents against the env)."""
     import zipfile
 
-    from .env import Observation
-
     try:
         with np.load(path, allow_pickle=False) as f:
             d = {k: f[k] for k in f.files}
@@ -825,34 +592,13 @@ def load_demos(path: str) -> Transition:
 
 # ------------------------------------------------------------------------------------------------
 def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None):
-    """``(env, params)`` by name: the probe envs here, everything else through
-    :func:`dmfd_jax.env.make`. One-line ValueError for an unknown name or an unsupported obs_mode."""
-    if horizon is not None and horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    if name in PROBE_ENVS:
-        from .agents.probe_env import make_probe
-
-        modes = ("state",) if name == "probe_state" else ("state", "image")
-        if obs_mode not in modes:
-            raise ValueError(f"env {name!r} has no {obs_mode!r} observations (supported: {', '.join(modes)})")
-        kw = {} if horizon is None else {"horizon": horizon}
-        return make_probe(num_envs, obs_mode, obs_modes=modes, **kw)
-    from . import env as env_lib
-
-    kw = {"num_envs": num_envs, "obs_mode": obs_mode}
-    if horizon is not None:
-        kw["horizon"] = horizon
+    """``(env, params)`` by name: :func:`dmfd_jax.env.make` (the tasks and the probe test envs) with
+    its error cut to one line."""
     try:
-        env, params = env_lib.make(name, **kw)
+        return env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon)
     except ValueError as err:
         msg = str(err).splitlines()[0] if str(err) else repr(err)
-        if msg.startswith("unknown environment"):
-            msg += ", " + ", ".join(PROBE_ENVS)
         raise ValueError(msg) from err
-    modes = getattr(env, "obs_modes", None)
-    if modes is not None and obs_mode not in modes:
-        raise ValueError(f"env {name!r} has no {obs_mode!r} observations (supported: {', '.join(modes)})")
-    return env, params
 
 
 def get_demos(config: TrainConfig, env, params, key=None):
@@ -867,7 +613,7 @@ def get_demos(config: TrainConfig, env, params, key=None):
         return None, params
     key = jax.random.PRNGKey(config.seed + 104729) if key is None else key
     if config.env in PROBE_ENVS:
-        from .agents.probe_env import collect_demos, rsi_bank_from_demos
+        from .tasks.probe import collect_demos, rsi_bank_from_demos
 
         if config.demos_path:
             demos = load_demos(config.demos_path)
@@ -912,8 +658,6 @@ def repeat_demos(demos: Transition, copies: int) -> Transition:
 
 def transitions_from_dataset(data) -> Transition:
     """Flat buffer rows [J T, ...] from a :class:`dmfd_jax.demos.Dataset` (episode order)."""
-    from .env import Observation
-
     t = data.transitions()
     n = t["action"].shape[0]
     terminated = t["terminated"].astype(bool)

@@ -1,4 +1,4 @@
-"""DMfD agent and baselines: networks (flax), pure losses, the update, and a probe env for tests."""
+"""DMfD agent and baselines: configuration and presets, networks (flax), pure losses, the update."""
 
 from .dmfd import ALGOS, BASELINES, PRESETS, Agent, AgentConfig, AgentState, make_agent, resolve_agent_config
 

@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from ..buffer import Transition
-from ..env import Observation
+from ..types import Observation, Transition
 from . import losses
-from .dmfd import Agent, AgentConfig, AgentState
+from .config import AgentConfig
+from .core import Agent, AgentState
 from .networks import Actor, set_state_norm
 
 

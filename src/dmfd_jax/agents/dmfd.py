@@ -43,252 +43,33 @@ therefore does not override a preset).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, NamedTuple
-
 import chex
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
-from ..buffer import Transition, random_shift
-from ..env import Observation
+from ..buffer import random_shift
+from ..types import Observation, Transition
 from . import losses
-from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS, Actor, ImageEncoder, TwinCritic, set_state_norm
-
-
-@dataclasses.dataclass(frozen=True)
-class AgentConfig:
-    """Agent hyper-parameters. Fields left ``None`` are filled from the ALGO preset."""
-
-    hidden_dim: int = 1024
-    """Width of the two hidden dense layers of the actor and the critics (paper: 1024)."""
-    activation: str = "tanh"
-    """Activation of the dense layers: tanh (paper), relu (public code, state) or leaky_relu (code, image)."""
-    encoder: str = "paper"
-    """Image encoder: 'paper' (4 conv 3x3/32/stride 1, flattened) or 'code' (conv stride 2 first, 50-d LN+tanh)."""
-    feature_dim: int = 50
-    """Feature size of the 'code' image encoder."""
-    critic_inputs: str = "image+state"
-    """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
-    'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""
-    gamma: float = 0.9
-    """Discount factor (paper 0.9; public code 0.99)."""
-    tau: float = 0.005
-    """Polyak rate of the target critics, applied after every gradient step."""
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the critics."""
-    actor_weight_decay: float = 1e-4
-    """Coupled L2 weight decay of the actor (PyTorch Adam weight_decay); critics have none."""
-    batch_size: int = 256
-    """Transitions per gradient step."""
-    awac_beta: float = 2.0
-    """AWAC temperature: weights = batch_size * softmax(advantage / beta) over the batch."""
-    entropy_weight: float | None = None
-    """w_E in L_pi = (1 - w_E) L_A + w_E L_E (preset: dmfd 0.1, awac 0, sac 1)."""
-    entropy_alpha: float | None = None
-    """alpha in L_E (fixed) or the initial value when learned (preset: dmfd/awac 0.5, sac 0.1)."""
-    learn_alpha: bool | None = None
-    """Learn alpha with the SAC temperature loss towards target_entropy (preset: sac only)."""
-    alpha_lr: float = 1e-4
-    """Adam learning rate of log alpha (when learned)."""
-    target_entropy: float | None = None
-    """Target entropy of the learned alpha; None = -action_dim."""
-    backup_entropy: bool | None = None
-    """Subtract alpha * log pi(a'|s') in the critic target (preset: sac only; DMfD uses alpha = 0 there)."""
-    bootstrap_at_horizon: bool | None = None
-    """Bootstrap through the horizon (infinite-horizon SAC baselines); DMfD treats it as terminal (b = r)."""
-    log_std_min: float = -6.0
-    """log sigma = log_std_min + (log_std_max - log_std_min) * sigmoid(theta), theta init 0."""
-    log_std_max: float = 0.0
-    """Upper bound of log sigma (see log_std_min)."""
-    compute_dtype: str = "float32"
-    """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
-    obs_norm: bool = False
-    """Standardise the reduced state (actor and critics) by the demo rows' mean and std, fixed at init (the
-    paper feeds raw coordinates; the 'cpu' budget turns this on: a centimetre is then a visible input change)."""
-    # --- baselines (reference_setup.md §9) ---
-    objective: str = "rl"
-    """'rl' (actor-critic, all presets but bc) or 'bc' (behaviour cloning: actor only, demo rows only)."""
-    bc_loss: str = "mse"
-    """BC loss: 'mse' (mean action vs demo action, the reference) or 'nll' (Gaussian NLL, fits sigma too)."""
-    bc_lr: float = 5e-4
-    """Adam learning rate of BC (bc, and the pre-training of sac_bc); reference run_bc.py."""
-    bc_adam_b1: float = 0.95
-    """Adam beta1 of BC (reference: betas (0.95, 0.9))."""
-    bc_adam_b2: float = 0.9
-    """Adam beta2 of BC."""
-    bc_batch_size: int = 512
-    """Batch of the BC pre-training of sac_bc (bc itself samples batch_size, 512 by its preset)."""
-    bc_pretrain_steps: int = 0
-    """sac_bc: BC gradient steps on the demos at init, before RL starts (0 = none)."""
-    target_augs: int = 0
-    """DrQ K: random-shift views of s' averaged in the critic target (0 = use the batch as sampled)."""
-    q_augs: int = 0
-    """DrQ M: random-shift views of s averaged in the critic loss; the first view feeds the actor (0 = as sampled)."""
-    aug_pad: int = 2
-    """Pad of the in-update random shift (per sample) of sac_drq / sac_curl; the buffer's crop is then off."""
-    actor_encoder: str = "own"
-    """Image actor's encoder: 'own' (DMfD: trained by the actor loss; CURL adds its InfoNCE term) or
-    'critic' (DrQ / SAC-AE: the first critic's encoder, trained by the critic loss only, detached in the
-    actor loss; the pixels then learn from the Bellman error, the stronger signal)."""
-    actor_update_every: int = 1
-    """Update the actor, the temperature, CURL's parts and the target critics on every k-th gradient step
-    only (the critics every step): the SAC/CURL/DrQ references use 2, DMfD/AWAC 1."""
-    curl_weight: float = 0.0
-    """Weight of CURL's InfoNCE loss added to the actor loss (0 = off; sac_curl 1); needs encoder 'code'."""
-    encoder_tau: float = 0.05
-    """Polyak rate of CURL's momentum key encoder."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    agent: dict
-    use_demos: bool
-    rsi: bool  # RSI on: rsi_prob 0.2 (state) / 0.3 (image)
-    demo_only: bool = False  # sample gradient batches from the (protected) demo rows only (bc)
-    image_only: bool = False  # the method is defined on images (sac_drq, sac_curl)
-    # trainer-level values (TrainConfig fields left None): buffer_capacity, random_steps
-    train: dict = dataclasses.field(default_factory=dict)
-    # agent values for some environments, by name prefix (the references tuned lr per task)
-    per_env: dict = dataclasses.field(default_factory=dict)
-
-
-# The SAC baselines' own settings (reference_setup.md §9, the CURL/SoftAgent SAC the paper ran):
-# learned alpha from 0.1, batch 128, gamma 0.99, critic tau 0.01, actor and targets every 2 steps,
-# lr 1e-3 (5e-4 on the cloth tasks), a 100k buffer and 1,000 uniformly random first env steps.
-_SAC = dict(entropy_weight=1.0, entropy_alpha=0.1, learn_alpha=True, backup_entropy=True, bootstrap_at_horizon=True,
-            batch_size=128, gamma=0.99, tau=0.01, actor_lr=1e-3, critic_lr=1e-3, actor_update_every=2)
-_SAC_TRAIN = dict(buffer_capacity=100_000, random_steps=1000)
-_SAC_PER_ENV = {"cloth": dict(actor_lr=5e-4, critic_lr=5e-4)}
-
-PRESETS: dict[str, Preset] = {
-    "dmfd": Preset(dict(entropy_weight=0.1, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
-                        bootstrap_at_horizon=False), use_demos=True, rsi=True),
-    "awac": Preset(dict(entropy_weight=0.0, entropy_alpha=0.5, learn_alpha=False, backup_entropy=False,
-                        bootstrap_at_horizon=False), use_demos=True, rsi=False),
-    "sac": Preset(_SAC, use_demos=False, rsi=False, train=_SAC_TRAIN, per_env=_SAC_PER_ENV),
-    "sac_lfd": Preset(_SAC, use_demos=True, rsi=False, train=_SAC_TRAIN, per_env=_SAC_PER_ENV),
-}
-
-# The remaining baselines (§9). Kept apart from PRESETS (the paper's four RL configurations).
-BASELINES: dict[str, Preset] = {
-    # the RL knobs are unused by BC; filled so the config resolves like any other
-    "bc": Preset(dict(_SAC, objective="bc", hidden_dim=512, batch_size=512, encoder="bc"), use_demos=True, rsi=False,
-                 demo_only=True),
-    "sac_bc": Preset(dict(_SAC, bc_pretrain_steps=2000), use_demos=True, rsi=False, train=_SAC_TRAIN,
-                     per_env=_SAC_PER_ENV),
-    # DrQ's config.yml: batch 128, lr 1e-3, critic tau 0.01; its DrQ-style encoder is 'code'
-    # DrQ: its actor reads the critic's detached encoder
-    "sac_drq": Preset(dict(_SAC, target_augs=2, q_augs=2, encoder="code", actor_encoder="critic"), use_demos=False,
-                      rsi=False, image_only=True, train=_SAC_TRAIN),
-    # CURL: RAD-style single random-shift view for the RL losses + the contrastive term
-    # CURL's image lr 3e-4 (1e-4 on Cloth Fold)
-    "sac_curl": Preset(dict(_SAC, target_augs=1, q_augs=1, curl_weight=1.0, encoder="code", actor_lr=3e-4,
-                            critic_lr=3e-4), use_demos=False, rsi=False, image_only=True, train=_SAC_TRAIN,
-                       per_env={"cloth": dict(actor_lr=1e-4, critic_lr=1e-4)}),
-}
-
-ALGOS: dict[str, Preset] = {**PRESETS, **BASELINES}
-
-
-def resolve_agent_config(config: AgentConfig, algo: str, env: str = "") -> AgentConfig:
-    """Fill the fields left ``None`` (or at their default, see the module docstring) from ``algo``
-    (and its per-environment values for ``env``)."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown ALGO {algo!r}; valid: {', '.join(ALGOS)}")
-    preset = ALGOS[algo]
-    values = dict(preset.agent)
-    for prefix, extra in preset.per_env.items():
-        if env.startswith(prefix):
-            values.update(extra)
-    defaults = AgentConfig()
-    fill = {k: v for k, v in values.items()
-            if getattr(config, k) is None or getattr(config, k) == getattr(defaults, k)}
-    return dataclasses.replace(config, **fill)
-
-
-def check_agent_config(c: AgentConfig) -> None:
-    """Raise ValueError (one line) on a bad setting."""
-    unresolved = [f.name for f in dataclasses.fields(c) if getattr(c, f.name) is None and f.name != "target_entropy"]
-    if unresolved:
-        raise ValueError(f"agent config not resolved (call resolve_agent_config): {unresolved}")
-    if c.activation not in ACTIVATIONS:
-        raise ValueError(f"unknown activation {c.activation!r}; valid: {', '.join(ACTIVATIONS)}")
-    if c.encoder not in ENCODERS:
-        raise ValueError(f"unknown encoder {c.encoder!r}; valid: {', '.join(ENCODERS)}")
-    if c.critic_inputs not in CRITIC_INPUTS:
-        raise ValueError(f"unknown critic_inputs {c.critic_inputs!r}; valid: {', '.join(CRITIC_INPUTS)}")
-    if c.compute_dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"compute_dtype must be float32 or bfloat16, got {c.compute_dtype!r}")
-    if not 0.0 <= c.entropy_weight <= 1.0:
-        raise ValueError(f"entropy_weight must be in [0, 1], got {c.entropy_weight}")
-    if not 0.0 < c.gamma <= 1.0:
-        raise ValueError(f"gamma must be in (0, 1], got {c.gamma}")
-    if not 0.0 < c.tau <= 1.0:
-        raise ValueError(f"tau must be in (0, 1], got {c.tau}")
-    for name in ("hidden_dim", "batch_size", "feature_dim", "actor_update_every"):
-        if getattr(c, name) <= 0:
-            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
-    if c.awac_beta <= 0:
-        raise ValueError(f"awac_beta must be > 0, got {c.awac_beta}")
-    if c.objective not in ("rl", "bc"):
-        raise ValueError(f"objective must be 'rl' or 'bc', got {c.objective!r}")
-    if c.bc_loss not in ("mse", "nll"):
-        raise ValueError(f"bc_loss must be 'mse' or 'nll', got {c.bc_loss!r}")
-    for name in ("bc_pretrain_steps", "target_augs", "q_augs", "aug_pad"):
-        if getattr(c, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
-    if c.actor_encoder not in ("own", "critic"):
-        raise ValueError(f"actor_encoder must be 'own' or 'critic', got {c.actor_encoder!r}")
-    if c.actor_encoder == "critic" and (c.critic_inputs == "state" or c.curl_weight > 0):
-        raise ValueError("actor_encoder 'critic' needs an image critic (critic_inputs with image) and no CURL")
-    if c.curl_weight < 0:
-        raise ValueError(f"curl_weight must be >= 0, got {c.curl_weight}")
-    if c.curl_weight > 0 and c.encoder != "code":
-        raise ValueError("CURL (curl_weight > 0) needs encoder 'code' (its bilinear W is feature_dim^2)")
-
-
-def agent_augments(c: AgentConfig) -> bool:
-    """The update draws its own random-shift views (DrQ / CURL), so the buffer must not crop."""
-    return c.target_augs > 0 or c.q_augs > 0 or c.curl_weight > 0
-
-
-@struct.dataclass
-class AgentState:
-    """Parameters and optimiser states (one seed). log_alpha: [] float32 (constant unless learned);
-    steps: [] int32 gradient steps done."""
-
-    actor_params: Any
-    critic_params: Any
-    target_critic_params: Any
-    actor_opt_state: Any
-    critic_opt_state: Any
-    log_alpha: jnp.ndarray
-    alpha_opt_state: Any
-    steps: jnp.ndarray
-    aux: Any = None
-    """CURL: dict(w, w_opt_state, key_encoder); a [] float32 placeholder otherwise (keeps checkpoints simple)."""
-
-
-class Agent(NamedTuple):
-    init: Any
-    act: Any
-    update: Any
-    actor: Actor
-    critic: TwinCritic
-    config: AgentConfig
+from .baselines import make_bc_agent
+from .config import (  # noqa: F401  (re-exported: the agent's public names)
+    ALGOS,
+    BASELINES,
+    PRESETS,
+    AgentConfig,
+    Preset,
+    agent_augments,
+    check_agent_config,
+    resolve_agent_config,
+)
+from .core import Agent, AgentState
+from .networks import Actor, ImageEncoder, TwinCritic, set_state_norm
 
 
 def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
     check_agent_config(config)
     c = config
     if c.objective == "bc":
-        from .baselines import make_bc_agent
-
         return make_bc_agent(config, action_dim, use_image)
     if agent_augments(c) and not use_image:
         raise ValueError("DrQ / CURL augmentations (target_augs, q_augs, curl_weight) need image observations")

@@ -1,8 +1,8 @@
-"""The four DMfD tasks, registered with :func:`dmfd_jax.env.make` from the specs in ``envs/``.
+"""The four DMfD tasks, made from the specs in ``envs/`` (:func:`dmfd_jax.env.make` registers them).
 
     env, params = make("cloth_fold_diag", num_envs=16, obs_mode="image", horizon=75)
 
-Every ``envs/<name>.toml`` (``$DMFD_ENVS`` overrides the directory) is one environment; its
+Every ``envs/<name>.toml`` is one environment (:func:`envs_dir` says where the folder is found); its
 ``task`` field picks the implementation:
 
 =====================  ==================================  ==========================
@@ -14,7 +14,7 @@ implementation         environments                        reference (SoftGym/DM
                        cloth_fold_diag (= _unpinned)       ClothFoldRobotHard
 =====================  ==================================  ==========================
 
-``make(name, num_envs=1, obs_mode="state", horizon=None, bank_size=None, cache_dir=None,
+``make_from_spec(spec, num_envs=1, obs_mode="state", horizon=None, bank_size=None, cache_dir=None,
 backend="warp", overrides=None)`` returns ``(env, params)``: a :class:`~.base.TaskEnv` and its
 :class:`~.base.EnvParams` (the initial-state bank, the RSI demos once attached, reward scale and
 RSI probability). ``horizon`` defaults to the spec's (75; the reference code's cloth tasks use
@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from pathlib import Path
 
 import jax.numpy as jnp
 
-from .. import env as _env
 from . import bank as _bank
 from .base import Bank, Demos, EnvParams, EnvState, Expert, Task, TaskEnv
 from .cloth_fold import ClothFold
@@ -41,10 +41,25 @@ TASKS: dict[str, type[Task]] = {t.kind: t for t in (StraightenRope, ClothFold, C
 OBJECT_TYPES = {k: t.Object for k, t in TASKS.items()}
 
 
-def envs_dir() -> Path:
-    """The spec directory: ``$DMFD_ENVS`` or the repository's ``envs/``."""
+def envs_search_path() -> list[Path]:
+    """Where the spec folder is looked for, in order: ``$DMFD_ENVS`` (alone, when set); the ``envs/`` of
+    the source checkout this package runs from (``<checkout>/src/dmfd_jax``: an editable install or
+    PYTHONPATH=src); the copy a wheel installs in ``<prefix>/share/dmfd_jax/envs`` (pyproject's
+    data-files)."""
     env = os.environ.get("DMFD_ENVS")
-    return Path(env) if env else Path(__file__).resolve().parents[3] / "envs"
+    if env:
+        return [Path(env)]
+    package = Path(__file__).resolve().parent.parent  # <checkout>/src/dmfd_jax, or site-packages/dmfd_jax
+    root = package.parent.parent
+    checkout = [root / "envs"] if package.parent.name == "src" and (root / "pyproject.toml").is_file() else []
+    return checkout + [Path(sys.prefix) / "share" / "dmfd_jax" / "envs"]
+
+
+def envs_dir() -> Path:
+    """The spec directory: the first folder of :func:`envs_search_path` that exists (the first one
+    when none does, for the error message)."""
+    path = envs_search_path()
+    return next((d for d in path if d.is_dir()), path[0])
 
 
 def _dir_problem(d: Path) -> str | None:
@@ -52,6 +67,11 @@ def _dir_problem(d: Path) -> str | None:
         return None
     where = f"DMFD_ENVS={os.environ['DMFD_ENVS']}" if os.environ.get("DMFD_ENVS") else f"spec directory {d}"
     return f"{where}: environment spec directory not found (DMFD_ENVS names the folder of envs/*.toml)"
+
+
+def spec_dir_problem() -> str | None:
+    """Why no spec directory is found (None when one is)."""
+    return _dir_problem(envs_dir())
 
 
 @functools.cache
@@ -99,7 +119,7 @@ def make_task(spec: TaskSpec) -> Task:
     return TASKS[spec.task](spec)
 
 
-def make_env(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon: int | None = None,
+def make_from_spec(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon: int | None = None,
              bank_size: int | None = None, cache_dir=None, backend: str = "warp", overrides=None,
              verbose: bool = False):
     """(env, params) for a spec; the bank is loaded from the cache or generated there."""
@@ -115,23 +135,6 @@ def make_env(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon
     return env, params
 
 
-def _broken(err: Exception, **_):
-    raise err
-
-
-def register_all() -> None:
-    """Register every valid spec; a broken one is registered as its own error (so ``make`` names
-    the file and field), and a missing spec directory makes ``make`` say so."""
-    for name, spec in specs().items():
-        _env.register(name, functools.partial(make_env, spec), aliases=spec.aliases)
-    for name, err in spec_errors().items():
-        _env.register(name, functools.partial(_broken, err))
-    problem = _dir_problem(envs_dir())
-    if problem:
-        _env.set_problem(problem)
-
-
-register_all()
-
 __all__ = ["TASKS", "Bank", "Demos", "EnvParams", "EnvState", "Expert", "SpecError", "Task", "TaskEnv",
-           "TaskSpec", "envs_dir", "get_spec", "make_env", "make_task", "spec_errors", "spec_hash", "specs"]
+           "TaskSpec", "envs_dir", "envs_search_path", "get_spec", "make_from_spec", "make_task", "spec_dir_problem",
+           "spec_errors", "spec_hash", "specs"]

@@ -41,8 +41,8 @@ import numpy as np
 from flax import struct
 
 from .. import sim
-from ..env import Observation, TimeStep
 from ..sim import Model, SimConfig, SimState
+from ..types import Observation, TimeStep
 from .spec import PickerSpec, TaskSpec, to_dict
 
 OBS_MODES = ("state", "image")

@@ -29,8 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ..buffer import Transition
-from ..env import Observation, TimeStep
+from ..types import Observation, TimeStep, Transition
 
 
 @struct.dataclass
@@ -208,7 +207,8 @@ def make_probe(num_envs: int = 4, obs_mode: str = "state", *, demo_episodes: int
                **kwargs: Any) -> tuple[ProbeEnv, ProbeParams]:
     """``(env, params)`` with an RSI bank built from ``demo_episodes`` expert episodes."""
     if obs_mode not in ("state", "image"):
-        raise ValueError(f"probe: obs_mode must be 'state' or 'image', got {obs_mode!r}")
+        modes = kwargs.get("obs_modes", ("state", "image"))
+        raise ValueError(f"probe: obs_mode must be {' or '.join(map(repr, modes))}, got {obs_mode!r}")
     env = ProbeEnv(num_envs=num_envs, obs_mode=obs_mode, **kwargs)
     # the expert's states in closed form (NumPy: no compilation for a test fixture)
     rng = np.random.default_rng(seed + 12345)
