@@ -13,16 +13,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
 import jax
 
+from dmfd_jax import demos, provenance
+from dmfd_jax import env as dmfd_env
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import demos, provenance  # noqa: E402
-from dmfd_jax import env as dmfd_env  # noqa: E402
 
 
 def main(argv=None) -> dict:

@@ -27,7 +27,6 @@ import os
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -36,29 +35,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dmfd_jax import gym as dgym
+from dmfd_jax.provenance import commit, device_name
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import gym as dgym  # noqa: E402
 
 # Steps per lax.scan block: a cloth env step is ~1000x dearer than a rope step on the CPU.
 SCAN_STEPS = {"straighten_rope": 25}
 CLOTH_SCAN_STEPS = 2
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else d.device_kind.replace(" ", "_")
-
-
-def commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return out + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def timed(step_block, steps_per_block: int, batch: int, min_time: float, repeats: int) -> tuple[float, int]:

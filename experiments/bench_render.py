@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
+from dmfd_jax.provenance import device_name
 from dmfd_jax.render import cloth_fold_camera, diagonal_camera, make_scene, render, rope_camera
 from dmfd_jax.sim.model import flat_grid_positions
 
@@ -56,11 +57,6 @@ class Config:
     """batch sizes of the env-step comparison"""
     env_steps: int = 20
     """env steps per timed block of the env-step comparison"""
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else d.device_kind
 
 
 def make_task(task: str, batch: int, grid: int, key):
@@ -99,7 +95,7 @@ def bench_one(cfg: Config, task: str, batch: int) -> dict:
         fn(scene).block_until_ready()
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    return {"device": device_name(), "task": task, "batch": batch, "frames_per_s": batch / med,
+    return {"device": device_name(slug=False), "task": task, "batch": batch, "frames_per_s": batch / med,
             "height": cfg.height, "width": cfg.width, "supersample": cfg.supersample,
             "grid": cfg.grid if task != "rope" else 41, "accel": cfg.accel, "median_s": med}
 
@@ -132,7 +128,7 @@ def env_step_rate(task: str, obs_mode: str, batch: int, steps: int, repeats: int
 def bench_env(cfg: Config, task: str, batch: int, cache_dir: str) -> dict:
     rates = {m: env_step_rate(task, m, batch, cfg.env_steps, max(3, cfg.repeats // 3), cache_dir)
              for m in ("state", "image")}
-    return {"device": device_name(), "task": task, "batch": batch, "kind": "env_step",
+    return {"device": device_name(slug=False), "task": task, "batch": batch, "kind": "env_step",
             "state_env_steps_per_s": rates["state"], "image_env_steps_per_s": rates["image"],
             "image_over_state": rates["image"] / rates["state"], "env_steps_per_block": cfg.env_steps}
 
@@ -165,7 +161,7 @@ def main(cfg: Config) -> list[dict]:
                     print(f"{r['device']:<24} {task:<16} {b:>6} {r['state_env_steps_per_s']:>14.1f} "
                           f"{r['image_env_steps_per_s']:>14.1f} {r['image_over_state']:>6.2f}", flush=True)
     if cfg.out_dir:
-        dev = re.sub(r"[^A-Za-z0-9._-]+", "_", device_name())
+        dev = re.sub(r"[^A-Za-z0-9._-]+", "_", device_name(slug=False))
         path = Path(cfg.out_dir) / f"bench_render_{dev}.json"
         old = json.loads(path.read_text()) if path.exists() else []
         new_keys = {_key(r) for r in records}

@@ -18,7 +18,6 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -26,18 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from dmfd_jax import sim  # noqa: E402
-from dmfd_jax.sim.defaults import DEFAULT_CLOTH_RESOLUTION, cloth_config  # noqa: E402
+from dmfd_jax import sim
+from dmfd_jax.provenance import device_name
+from dmfd_jax.sim.defaults import DEFAULT_CLOTH_RESOLUTION, cloth_config
 
 SIDE = 0.74375  # 120 particles at 0.00625 m
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return "cpu"
-    return d.device_kind.replace(" ", "_")
 
 
 def cloth_scene(batch: int, n: int):

@@ -16,25 +16,20 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
 import jax
 
+from dmfd_jax import demos, provenance
+from dmfd_jax import env as dmfd_env
+from dmfd_jax.provenance import device_name
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import demos, provenance  # noqa: E402
-from dmfd_jax import env as dmfd_env  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results" / "experts.json"
 # Paper's expert p_hat(H) (reference_setup.md), for the printout.
 PAPER = {"straighten_rope": 0.829, "cloth_fold": 0.706, "cloth_fold_diag_pinned": 0.906, "cloth_fold_diag": 0.927}
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else d.device_kind.replace(" ", "_")
 
 
 def progress(done, total, seconds):

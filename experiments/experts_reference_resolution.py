@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import jax
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from dmfd_jax import demos, env  # noqa: E402
+from dmfd_jax import demos, env
 
 
 def main(argv=None) -> int:

@@ -32,9 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dmfd_jax import env as dmfd_env
+from dmfd_jax.provenance import device_name
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-from dmfd_jax import env as dmfd_env  # noqa: E402
 
 TASKS = ("straighten_rope", "cloth_fold", "cloth_fold_diag_pinned", "cloth_fold_diag")
 MODES = ("random", "extreme", "nonfinite", "dive")
@@ -42,11 +43,6 @@ FULL_STEPS = 100_000
 TOL = 1e-5
 BINS = np.linspace(0.0, 20.0, 2001)  # edge stretch histogram: length / rest in steps of 0.01
 COUNTS = ("nonfinite", "below_floor", "inside_box", "picker_inside_box")
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else d.device_kind.replace(" ", "_")
 
 
 def actions(key, mode, e: int, pickers: int):

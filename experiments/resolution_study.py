@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -25,9 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from dmfd_jax import sim  # noqa: E402
-from dmfd_jax.sim import scripted  # noqa: E402
+from dmfd_jax import sim
+from dmfd_jax.sim import scripted
 
 SIDE = 0.74375  # 120 particles at 0.00625 m
 TABLE = ((0.0, 0.0, 0.0), (0.8, 0.1, 0.8))
