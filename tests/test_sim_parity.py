@@ -1,5 +1,5 @@
-"""Warp kernels vs their pure-JAX twin: same math, so the same trajectory (max |dx| <= 1e-4 m
-over 100 substeps) with contacts, grasps and self-collision all active."""
+"""Warp kernels vs their pure-JAX twin: same math, so the same trajectory (max |dx| <= 1e-5 m for the
+cloth, 2e-6 m for the rope, over 100 substeps) with contacts, grasps and self-collision all active."""
 
 from __future__ import annotations
 
@@ -13,7 +13,10 @@ import scenes
 from dmfd_jax import sim
 from dmfd_jax.sim import jax_ops
 
-TOL = 1e-4
+# About 5-10x the float32 rounding the two backends' different summation orders accumulate here
+# (the assertion messages print the measured error).
+TOL = 1e-5
+ROPE_TOL = 2e-6
 
 
 def _run(model, state, acts, cfg):
@@ -76,7 +79,7 @@ def test_rope_parity_grasp_pull():
     assert np.all(np.asarray(fw.held)[1] >= 0)
     np.testing.assert_array_equal(np.asarray(fw.held), np.asarray(fj.held))
     err = np.max(np.abs(tw - tj))
-    assert err <= TOL, f"Warp vs JAX max |dx| = {err:.3g} m"
+    assert err <= ROPE_TOL, f"Warp vs JAX max |dx| = {err:.3g} m"
 
 
 @pytest.mark.gpu

@@ -203,6 +203,28 @@ def dmfd_env_dir():
     return envs_dir()
 
 
+def test_envs_found_from_a_checkout_or_an_installed_wheel(monkeypatch, tmp_path):
+    import sys
+    from pathlib import Path
+
+    from dmfd_jax import tasks
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.delenv("DMFD_ENVS", raising=False)
+    path = tasks.envs_search_path()
+    assert path[0] == root / "envs" and tasks.envs_dir() == root / "envs"
+    assert path[-1] == Path(sys.prefix) / "share" / "dmfd_jax" / "envs"  # pyproject's data-files
+    # installed (not a checkout): the wheel's copy
+    share = tmp_path / "share" / "dmfd_jax" / "envs"
+    share.mkdir(parents=True)
+    monkeypatch.setattr(sys, "prefix", str(tmp_path))
+    installed = tmp_path / "lib" / "site-packages" / "dmfd_jax" / "tasks" / "__init__.py"
+    monkeypatch.setattr(tasks, "__file__", str(installed))
+    assert tasks.envs_search_path() == [share] and tasks.envs_dir() == share
+    monkeypatch.setenv("DMFD_ENVS", str(tmp_path / "mine"))
+    assert tasks.envs_dir() == tmp_path / "mine"
+
+
 def test_spec_hash_tracks_dynamics_not_text():
     s = get_spec("cloth_fold")
     assert spec.spec_hash(s) == spec.spec_hash(spec.override(s, {"description": "other words"}))
