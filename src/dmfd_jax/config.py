@@ -2,13 +2,13 @@
 
     config = resolve_config(TrainConfig(env="cloth_fold_diag", algo="dmfd", budget="cpu"))
 
-:func:`resolve_config` fills every field the user left unset, in this order: the budget
+A field left ``None`` is unset, and only ``None`` is: a value set by the user, even the paper's default,
+always wins. :func:`resolve_config` fills every unset field, in this order: the budget
 (:func:`apply_budget`: the 'cpu' budget's ``CPU_BUDGET``, ``CPU_LEARNING`` and ``CPU_BUDGET_PER_ENV``;
-the paper's budget fills nothing), then the ALGO preset and the observation mode (the paper's protocol),
-then the agent's preset (:func:`dmfd_jax.agents.config.resolve_agent_config`) and the budget's agent
-values (:func:`apply_budget_agent`). A field set by the user is never replaced. "Unset" is ``None``,
-except the loop sizes ``eval_every`` / ``chunk_env_steps`` / ``num_envs`` and the agent's fields, which
-count as unset while they equal their default. :func:`check_config` then validates the result.
+the paper's budget fills nothing), then the ALGO preset and the observation mode (the paper's protocol,
+``PAPER_LOOP``), then the agent: the ALGO preset with its per-environment values, the budget's agent
+values, the paper's (:func:`dmfd_jax.agents.config.resolve_agent_config`). :func:`check_config` then
+validates the result.
 """
 
 from __future__ import annotations
@@ -43,12 +43,14 @@ class TrainConfig:
     """Observation mode: 'state' (reduced state) or 'image' (actor: image; critics: image + state)."""
     total_env_steps: int | None = None
     """Env steps per seed (None: 3M state, 1M image as in the paper). Rounded up to whole chunks."""
-    num_envs: int = 50
-    """Parallel envs; every iteration steps each once, then does updates_per_step * num_envs updates."""
+    num_envs: int | None = None
+    """Parallel envs (None: the budget's, else 50); every iteration steps each once, then does
+    updates_per_step * num_envs updates."""
     updates_per_step: float = 1.0
     """Gradient updates per env step (UTD ratio; the reference does 1)."""
-    chunk_env_steps: int = 5000
-    """Env steps per jitted chunk (per seed); logging, evaluation and checkpoints happen between chunks."""
+    chunk_env_steps: int | None = None
+    """Env steps per jitted chunk (per seed; None: the budget's, else 5000); logging, evaluation and
+    checkpoints happen between chunks."""
     num_seeds: int = 1
     """Independent seeds trained in one vmapped program."""
     num_devices: int | None = None
@@ -88,8 +90,9 @@ class TrainConfig:
     """Random-shift augmentation of images at sample time: replicate-pad by this and crop back (0 = off)."""
     per_sample_crop: bool = False
     """One crop offset per sample instead of one per batch (the reference: one per batch)."""
-    eval_every: int = 10_000
-    """Evaluate (deterministic actions, p_hat at the horizon) every this many env steps (0 = only at the end)."""
+    eval_every: int | None = None
+    """Evaluate (deterministic actions, p_hat at the horizon) every this many env steps (0 = only at the end;
+    None: the budget's, else 10,000)."""
     eval_episodes: int = 10
     """Episodes per seed in each evaluation (the reference validates on 10)."""
     checkpoint_every: int = 100_000
@@ -131,7 +134,7 @@ RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoin
 # * agent: 256-wide relu networks (the public code's state activation), standardised states (obs_norm),
 #   learning rate 1e-3 - applied only where the ALGO preset sets nothing (baselines keep their settings).
 # The figures these give are in experiments/results/learning_cpu.json (experiments/learning_check.py).
-# Only fields left at None (or, for the agent and the loop sizes, at their defaults) are filled from it.
+# Only fields left at None are filled from it.
 CPU_BUDGET = dict(total_env_steps_state=2_000, total_env_steps_image=1_000, demo_episodes=8, eval_every=500,
                   chunk_env_steps=500, num_envs=10, agent=dict(hidden_dim=256))
 # The learning knobs, for the paper's tasks (the probe env's tests check the paper's algorithm itself).
@@ -144,6 +147,10 @@ CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo
                                               chunk_env_steps=2_000),
                       "cloth_fold_diag": _CPU_CLOTH_DIAG, "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG,
                       "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
+
+
+# The paper's loop sizes: num_envs, chunk_env_steps and eval_every where neither the user nor the budget sets them.
+PAPER_LOOP = dict(num_envs=50, chunk_env_steps=5000, eval_every=10_000)
 
 
 def budget_values(config: TrainConfig) -> dict:
@@ -164,7 +171,7 @@ def resolve_budget(budget: str) -> str:
 
 
 def apply_budget(config: TrainConfig) -> TrainConfig:
-    """Fill the budget's values into fields the user left unset (None, or at their paper default)."""
+    """Fill the budget's values into the fields the user left unset (None)."""
     budget = resolve_budget(config.budget)
     if budget == "paper":
         return dataclasses.replace(config, budget=budget)
@@ -183,23 +190,10 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
         fill["reward_norm"] = b["reward_norm"] and uses_demos
     if config.offline_updates is None and "offline_updates" in b:
         fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
-    defaults = TrainConfig()
     for name in ("eval_every", "chunk_env_steps", "num_envs"):
-        if getattr(config, name) == getattr(defaults, name):
+        if getattr(config, name) is None:
             fill[name] = b[name]
     return dataclasses.replace(config, **fill)
-
-
-def apply_budget_agent(agent: AgentConfig, config: TrainConfig) -> AgentConfig:
-    """The budget's agent values, after the ALGO preset: only fields still at their AgentConfig default that
-    the preset does not set (so the baselines keep their published widths and learning rates)."""
-    values = budget_values(config).get("agent", {})
-    preset = ALGOS[config.algo]
-    per_env = {k for prefix, extra in preset.per_env.items() if config.env.startswith(prefix) for k in extra}
-    defaults = AgentConfig()
-    fill = {k: v for k, v in values.items()
-            if getattr(agent, k) == getattr(defaults, k) and k not in preset.agent and k not in per_env}
-    return dataclasses.replace(agent, **fill)
 
 
 def resolve_config(config: TrainConfig) -> TrainConfig:
@@ -239,7 +233,12 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         fill["reward_norm"] = False
     if config.run_dir is None:
         fill["run_dir"] = f"runs/{config.env}_{config.obs_mode}_{config.algo}_seed{config.seed}"
-    fill["agent"] = apply_budget_agent(resolve_agent_config(config.agent, config.algo, config.env), config)
+    for name, value in PAPER_LOOP.items():
+        if getattr(config, name) is None:
+            fill[name] = value
+    # the budget's agent values go in after the ALGO preset (the baselines keep their published widths and rates)
+    fill["agent"] = resolve_agent_config(config.agent, config.algo, config.env,
+                                         budget=budget_values(config).get("agent"))
     fill["num_devices"] = resolve_num_devices(config.num_devices, config.num_seeds)
     c = dataclasses.replace(config, **fill)
     check_config(c)

@@ -45,7 +45,6 @@ from .config import (  # noqa: F401  (re-exported: the config's names were train
     RESUMABLE_FIELDS,
     TrainConfig,
     apply_budget,
-    apply_budget_agent,
     budget_values,
     check_config,
     config_from_dict,

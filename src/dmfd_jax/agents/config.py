@@ -1,9 +1,8 @@
 """The agent's hyper-parameters (:class:`AgentConfig`) and the ALGO presets (``PRESETS``, ``BASELINES``,
 ``ALGOS``) with their resolution; :mod:`.dmfd`'s docstring tables what each preset sets.
 
-Preset values fill fields left ``None`` or at their ``AgentConfig`` default (a baseline's width,
-batch or learning rate differ from the defaults; setting a field to its default value explicitly
-therefore does not override a preset).
+Preset values fill the fields left ``None`` (the only "unset"): a value set explicitly, even the paper's
+default, always wins over a preset.
 """
 
 from __future__ import annotations
@@ -15,32 +14,34 @@ from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
-    """Agent hyper-parameters. Fields left ``None`` are filled from the ALGO preset."""
+    """Agent hyper-parameters. A field left ``None`` is unset: :func:`resolve_agent_config` fills it from the
+    ALGO preset (and its per-environment values), then the budget's agent values, then ``AGENT_DEFAULTS``
+    (the paper's values, named in each field's docstring). A value set here always wins."""
 
-    hidden_dim: int = 1024
+    hidden_dim: int | None = None
     """Width of the two hidden dense layers of the actor and the critics (paper: 1024)."""
-    activation: str = "tanh"
+    activation: str | None = None
     """Activation of the dense layers: tanh (paper), relu (public code, state) or leaky_relu (code, image)."""
-    encoder: str = "paper"
+    encoder: str | None = None
     """Image encoder: 'paper' (4 conv 3x3/32/stride 1, flattened) or 'code' (conv stride 2 first, 50-d LN+tanh)."""
-    feature_dim: int = 50
+    feature_dim: int | None = None
     """Feature size of the 'code' image encoder."""
-    critic_inputs: str = "image+state"
+    critic_inputs: str | None = None
     """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
     'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""
-    gamma: float = 0.9
+    gamma: float | None = None
     """Discount factor (paper 0.9; public code 0.99)."""
-    tau: float = 0.005
+    tau: float | None = None
     """Polyak rate of the target critics, applied after every gradient step."""
-    actor_lr: float = 3e-4
+    actor_lr: float | None = None
     """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
+    critic_lr: float | None = None
     """Adam learning rate of the critics."""
-    actor_weight_decay: float = 1e-4
+    actor_weight_decay: float | None = None
     """Coupled L2 weight decay of the actor (PyTorch Adam weight_decay); critics have none."""
-    batch_size: int = 256
+    batch_size: int | None = None
     """Transitions per gradient step."""
-    awac_beta: float = 2.0
+    awac_beta: float | None = None
     """AWAC temperature: weights = batch_size * softmax(advantage / beta) over the batch."""
     entropy_weight: float | None = None
     """w_E in L_pi = (1 - w_E) L_A + w_E L_E (preset: dmfd 0.1, awac 0, sac 1)."""
@@ -48,7 +49,7 @@ class AgentConfig:
     """alpha in L_E (fixed) or the initial value when learned (preset: dmfd/awac 0.5, sac 0.1)."""
     learn_alpha: bool | None = None
     """Learn alpha with the SAC temperature loss towards target_entropy (preset: sac only)."""
-    alpha_lr: float = 1e-4
+    alpha_lr: float | None = None
     """Adam learning rate of log alpha (when learned)."""
     target_entropy: float | None = None
     """Target entropy of the learned alpha; None = -action_dim."""
@@ -56,47 +57,82 @@ class AgentConfig:
     """Subtract alpha * log pi(a'|s') in the critic target (preset: sac only; DMfD uses alpha = 0 there)."""
     bootstrap_at_horizon: bool | None = None
     """Bootstrap through the horizon (infinite-horizon SAC baselines); DMfD treats it as terminal (b = r)."""
-    log_std_min: float = -6.0
+    log_std_min: float | None = None
     """log sigma = log_std_min + (log_std_max - log_std_min) * sigmoid(theta), theta init 0."""
-    log_std_max: float = 0.0
+    log_std_max: float | None = None
     """Upper bound of log sigma (see log_std_min)."""
-    compute_dtype: str = "float32"
+    compute_dtype: str | None = None
     """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
-    obs_norm: bool = False
+    obs_norm: bool | None = None
     """Standardise the reduced state (actor and critics) by the demo rows' mean and std, fixed at init (the
     paper feeds raw coordinates; the 'cpu' budget turns this on: a centimetre is then a visible input change)."""
     # --- baselines (reference_setup.md §9) ---
-    objective: str = "rl"
+    objective: str | None = None
     """'rl' (actor-critic, all presets but bc) or 'bc' (behaviour cloning: actor only, demo rows only)."""
-    bc_loss: str = "mse"
+    bc_loss: str | None = None
     """BC loss: 'mse' (mean action vs demo action, the reference) or 'nll' (Gaussian NLL, fits sigma too)."""
-    bc_lr: float = 5e-4
+    bc_lr: float | None = None
     """Adam learning rate of BC (bc, and the pre-training of sac_bc); reference run_bc.py."""
-    bc_adam_b1: float = 0.95
+    bc_adam_b1: float | None = None
     """Adam beta1 of BC (reference: betas (0.95, 0.9))."""
-    bc_adam_b2: float = 0.9
+    bc_adam_b2: float | None = None
     """Adam beta2 of BC."""
-    bc_batch_size: int = 512
+    bc_batch_size: int | None = None
     """Batch of the BC pre-training of sac_bc (bc itself samples batch_size, 512 by its preset)."""
-    bc_pretrain_steps: int = 0
+    bc_pretrain_steps: int | None = None
     """sac_bc: BC gradient steps on the demos at init, before RL starts (0 = none)."""
-    target_augs: int = 0
+    target_augs: int | None = None
     """DrQ K: random-shift views of s' averaged in the critic target (0 = use the batch as sampled)."""
-    q_augs: int = 0
+    q_augs: int | None = None
     """DrQ M: random-shift views of s averaged in the critic loss; the first view feeds the actor (0 = as sampled)."""
-    aug_pad: int = 2
+    aug_pad: int | None = None
     """Pad of the in-update random shift (per sample) of sac_drq / sac_curl; the buffer's crop is then off."""
-    actor_encoder: str = "own"
+    actor_encoder: str | None = None
     """Image actor's encoder: 'own' (DMfD: trained by the actor loss; CURL adds its InfoNCE term) or
     'critic' (DrQ / SAC-AE: the first critic's encoder, trained by the critic loss only, detached in the
     actor loss; the pixels then learn from the Bellman error, the stronger signal)."""
-    actor_update_every: int = 1
+    actor_update_every: int | None = None
     """Update the actor, the temperature, CURL's parts and the target critics on every k-th gradient step
     only (the critics every step): the SAC/CURL/DrQ references use 2, DMfD/AWAC 1."""
-    curl_weight: float = 0.0
+    curl_weight: float | None = None
     """Weight of CURL's InfoNCE loss added to the actor loss (0 = off; sac_curl 1); needs encoder 'code'."""
-    encoder_tau: float = 0.05
+    encoder_tau: float | None = None
     """Polyak rate of CURL's momentum key encoder."""
+
+# The paper's values of every field no preset or budget set (what an unset field ends as).
+AGENT_DEFAULTS: dict = dict(
+    hidden_dim=1024,
+    activation="tanh",
+    encoder="paper",
+    feature_dim=50,
+    critic_inputs="image+state",
+    gamma=0.9,
+    tau=0.005,
+    actor_lr=3e-4,
+    critic_lr=3e-4,
+    actor_weight_decay=1e-4,
+    batch_size=256,
+    awac_beta=2.0,
+    alpha_lr=1e-4,
+    log_std_min=-6.0,
+    log_std_max=0.0,
+    compute_dtype="float32",
+    obs_norm=False,
+    objective="rl",
+    bc_loss="mse",
+    bc_lr=5e-4,
+    bc_adam_b1=0.95,
+    bc_adam_b2=0.9,
+    bc_batch_size=512,
+    bc_pretrain_steps=0,
+    target_augs=0,
+    q_augs=0,
+    aug_pad=2,
+    actor_encoder="own",
+    actor_update_every=1,
+    curl_weight=0.0,
+    encoder_tau=0.05,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,9 +186,10 @@ BASELINES: dict[str, Preset] = {
 ALGOS: dict[str, Preset] = {**PRESETS, **BASELINES}
 
 
-def resolve_agent_config(config: AgentConfig, algo: str, env: str = "") -> AgentConfig:
-    """Fill the fields left ``None`` (or at their default, see the module docstring) from ``algo``
-    (and its per-environment values for ``env``)."""
+def resolve_agent_config(config: AgentConfig, algo: str, env: str = "", budget: dict | None = None) -> AgentConfig:
+    """Fill every field left ``None``, in order: the ``algo`` preset with its per-environment values for
+    ``env``, then ``budget`` (a budget's agent values, :func:`dmfd_jax.config.budget_values`), then
+    ``AGENT_DEFAULTS``. Fields set by the user are kept, whatever their value."""
     if algo not in ALGOS:
         raise ValueError(f"unknown ALGO {algo!r}; valid: {', '.join(ALGOS)}")
     preset = ALGOS[algo]
@@ -160,9 +197,8 @@ def resolve_agent_config(config: AgentConfig, algo: str, env: str = "") -> Agent
     for prefix, extra in preset.per_env.items():
         if env.startswith(prefix):
             values.update(extra)
-    defaults = AgentConfig()
-    fill = {k: v for k, v in values.items()
-            if getattr(config, k) is None or getattr(config, k) == getattr(defaults, k)}
+    values = {**AGENT_DEFAULTS, **(budget or {}), **values}
+    fill = {k: v for k, v in values.items() if getattr(config, k) is None}
     return dataclasses.replace(config, **fill)
 
 

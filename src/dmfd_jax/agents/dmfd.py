@@ -36,9 +36,7 @@ Baselines (``BASELINES``, reference_setup.md §9; ``ALGOS`` = both tables) add t
 | sac_curl | sac (image)   | one random-shift view (RAD) + CURL InfoNCE on the actor's encoder (momentum key |
 |          |               | encoder); lr 3e-4 (1e-4 on the cloth tasks)                                    |
 
-Preset values fill fields left ``None`` or at their ``AgentConfig`` default (a baseline's width,
-batch or learning rate differ from the defaults; setting a field to its default value explicitly
-therefore does not override a preset).
+Preset values fill the fields left ``None`` (:mod:`.config`): a value set explicitly always wins.
 """
 
 from __future__ import annotations

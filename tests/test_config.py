@@ -1,0 +1,38 @@
+"""The config pipeline (dmfd_jax.config): budget -> preset -> per env -> user, where only None means unset."""
+
+from __future__ import annotations
+
+import pytest
+
+from dmfd_jax.agents.config import AGENT_DEFAULTS, AgentConfig, resolve_agent_config
+from dmfd_jax.config import CPU_BUDGET, PAPER_LOOP, TrainConfig, resolve_config
+
+
+def test_unset_fields_take_budget_then_paper_values():
+    cpu = resolve_config(TrainConfig(env="probe", budget="cpu"))
+    assert (cpu.num_envs, cpu.chunk_env_steps, cpu.eval_every) == tuple(
+        CPU_BUDGET[k] for k in ("num_envs", "chunk_env_steps", "eval_every"))
+    paper = resolve_config(TrainConfig(env="probe", budget="paper"))
+    assert {k: getattr(paper, k) for k in PAPER_LOOP} == PAPER_LOOP
+    assert {k: getattr(paper.agent, k) for k in AGENT_DEFAULTS} == AGENT_DEFAULTS  # dmfd's preset sets none of them
+
+
+def test_an_explicit_default_wins_over_budget_and_preset():
+    c = resolve_config(TrainConfig(env="probe", budget="cpu", num_envs=PAPER_LOOP["num_envs"],
+                                   eval_every=PAPER_LOOP["eval_every"], chunk_env_steps=PAPER_LOOP["chunk_env_steps"]))
+    assert {k: getattr(c, k) for k in PAPER_LOOP} == PAPER_LOOP
+    # bc's preset is 512 wide; the paper's 1024, set explicitly, is kept (it used to be replaced)
+    assert resolve_agent_config(AgentConfig(), "bc").hidden_dim == 512
+    assert resolve_agent_config(AgentConfig(hidden_dim=AGENT_DEFAULTS["hidden_dim"]), "bc").hidden_dim == 1024
+    # the cpu budget's agent values fill only what neither the user nor the preset set
+    cpu = resolve_config(TrainConfig(env="straighten_rope", budget="cpu", agent=AgentConfig(actor_lr=3e-4)))
+    assert cpu.agent.actor_lr == 3e-4 and cpu.agent.critic_lr == 1e-3 and cpu.agent.hidden_dim == 256
+    sac = resolve_config(TrainConfig(env="straighten_rope", algo="sac", budget="cpu"))
+    assert sac.agent.actor_lr == 1e-3 and sac.agent.batch_size == 128  # the preset's, not the budget's
+
+
+def test_an_unresolved_agent_config_is_refused():
+    from dmfd_jax.agents.dmfd import make_agent
+
+    with pytest.raises(ValueError, match="not resolved"):
+        make_agent(AgentConfig(), 2, False)
