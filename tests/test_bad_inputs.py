@@ -81,20 +81,37 @@ def test_cli_refuses_a_bad_dataset_before_creating_the_run_folder(rope, tmp_path
     assert not run.exists()
 
 
-def test_probe_npz_of_different_lengths(tmp_path):
-    from dmfd_jax.tasks.probe import collect_demos, make_probe
-    from dmfd_jax.train import save_demos
+def test_probe_dataset_of_different_lengths(tmp_path):
+    from dmfd_jax.tasks.probe import collect_demos, dataset, make_probe
 
     env, params = make_probe(4, "state")
-    d = jax.device_get(collect_demos(env, params, jax.random.PRNGKey(0), 4))
-    path = tmp_path / "probe_demos.npz"
-    save_demos(str(path), d.replace(reward=d.reward[:-3]))
-    res, run = _train_cli(tmp_path, "--env", "probe", "--demos-path", str(path), "--total-env-steps", "8",
+    data = dataset(env, jax.device_get(collect_demos(env, params, jax.random.PRNGKey(0), 4)))
+    data.arrays["rewards"] = data.arrays["rewards"][:, :-3]  # a consistent manifest, arrays that do not fit
+    npz, _ = demos.save(data, tmp_path / "probe_demos")
+    res, run = _train_cli(tmp_path, "--env", "probe", "--demos-path", str(npz), "--total-env-steps", "8",
                           "--num-envs", "4", "--chunk-env-steps", "4")
     assert res.returncode == 2, res.stderr[-2000:]
     lines = [x for x in res.stderr.strip().splitlines() if x.strip()]
-    assert lines[-1].startswith("error: ") and "probe_demos.npz: array reward has" in lines[-1], res.stderr[-2000:]
+    assert lines[-1].startswith("error: ") and "probe_demos.npz: array rewards has leading shape" in lines[-1], \
+        res.stderr[-2000:]
     assert not run.exists()
+
+
+def test_probe_dataset_round_trip_and_env_check(tmp_path):
+    from dmfd_jax.tasks.probe import collect_demos, dataset, make_probe
+    from dmfd_jax.train import TrainConfig, get_demos, resolve_config
+
+    env, params = make_probe(4, "state")
+    d = jax.device_get(collect_demos(env, params, jax.random.PRNGKey(0), 8))
+    npz, _ = demos.save(dataset(env, d), tmp_path / "probe_demos")
+    c = resolve_config(TrainConfig(env="probe", num_envs=4, demos_path=str(npz), demo_episodes=8))
+    back, bank = get_demos(c, env, params)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(d), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert bank.rsi_x.shape == (8 * env.horizon, env.dim)
+    other, _ = make_probe(4, "state", horizon=env.horizon + 1)
+    with pytest.raises(DatasetError, match="not for this ProbeEnv"):
+        demos.load(npz, env=other)
 
 
 # -- point 5: messages ------------------------------------------------------------------------------

@@ -79,7 +79,8 @@ class TrainConfig:
     demo_copies: int = 1
     """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
-    """An .npz of demonstration transitions (dmfd_jax.train.save_demos format) instead of generating them."""
+    """A dmfd_jax.demos dataset (<name>.npz + <name>.json, as experiments/experts.py writes) instead of
+    generating the demos."""
     buffer_capacity: int | None = None
     """Replay capacity in transitions (None: the preset's, else 2M state, 600k image as in the reference)."""
     random_steps: int | None = None

@@ -54,6 +54,7 @@ from .sim import Model
 from .stats import describe
 from .tasks.base import Demos, EnvParams, TaskEnv
 from .tasks.spec import digest, spec_hash
+from .types import Transition
 
 FORMAT_VERSION = 1
 STATE_KEYS = ("particle_q", "particle_qd", "picker_q", "held")
@@ -64,7 +65,10 @@ class DatasetError(ValueError):
 
 
 def env_hash(env: TaskEnv) -> str:
-    """What a dataset must match: the spec (with the env's actual horizon) and the grid."""
+    """What a dataset must match: the spec (with the env's actual horizon) and the grid; for a test env
+    without a spec (:mod:`dmfd_jax.tasks.probe`), its ``dataset_key()``."""
+    if not hasattr(env, "spec"):
+        return digest({"env": env.dataset_key(), "format": FORMAT_VERSION})
     spec = dataclasses.replace(env.spec, horizon=env.horizon)
     return digest({"spec": spec_hash(spec), "grid": [env.task.nx, env.task.ny], "format": FORMAT_VERSION})
 
@@ -100,6 +104,28 @@ class Dataset:
             out["image"] = flat(a["images"][:, :-1])
             out["next_image"] = flat(a["images"][:, 1:])
         return out
+
+
+def from_transitions(demos: Transition, horizon: int, meta: dict) -> Dataset:
+    """A ``kind: transitions`` dataset (no simulator states: a test env's, which rebuilds its RSI states
+    from the observations) from flat rows [J T, ...] in episode order, each episode ``horizon`` steps.
+    ``meta`` adds to the manifest (``env``, ``env_hash``, ``obs_mode``)."""
+    a = {k: np.asarray(v) for k, v in (("state", demos.obs.state), ("next", demos.next_obs.state),
+                                        ("actions", demos.action), ("rewards", demos.reward),
+                                        ("terminated", demos.terminated), ("truncated", demos.truncated))}
+    n = a["actions"].shape[0]
+    if n == 0 or n % horizon:
+        raise ValueError(f"{n} transition rows are not whole episodes of {horizon} steps")
+    j = n // horizon
+    ep = lambda x: x.reshape((j, horizon) + x.shape[1:])  # noqa: E731
+    arrays = {"obs": np.concatenate([ep(a["state"]), ep(a["next"])[:, -1:]], 1).astype(np.float32),
+              "actions": ep(a["actions"]).astype(np.float32), "rewards": ep(a["rewards"]).astype(np.float32),
+              "terminated": ep(a["terminated"]).astype(bool), "truncated": ep(a["truncated"]).astype(bool)}
+    if demos.obs.image is not None:
+        arrays["images"] = np.concatenate([ep(np.asarray(demos.obs.image)),
+                                           ep(np.asarray(demos.next_obs.image))[:, -1:]], 1)
+    return Dataset(arrays=arrays, meta={"format_version": FORMAT_VERSION, "kind": "transitions", "episodes": j,
+                                        "horizon": int(horizon), **meta})
 
 
 # ------------------------------------------------------------------------------------------
@@ -247,6 +273,10 @@ def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
                            f"this code reads {FORMAT_VERSION}")
     if env is not None:
         want = env_hash(env)
+        if manifest.get("env_hash") != want and not hasattr(env, "task"):
+            raise DatasetError(f"{npz}: made for env {manifest.get('env')!r} (horizon {manifest.get('horizon')}, "
+                               f"hash {str(manifest.get('env_hash'))[:12]}), not for this {type(env).__name__} "
+                               f"(horizon {env.horizon}, hash {want[:12]})")
         if manifest.get("env_hash") != want:
             raise DatasetError(
                 f"{npz}: made for env {manifest.get('env')!r} (horizon {manifest.get('horizon')}, grid "
@@ -288,7 +318,13 @@ _LAYOUT = {
     "particle_q": ("T", "float32", "finite"), "particle_qd": ("T", "float32", "finite"),
     "picker_q": ("T", "float32", "finite"), "held": ("T", "int32", None), "inv_mass": ("", "float32", "finite"),
 }
-REQUIRED = tuple(k for k in _LAYOUT if k != "images")
+REQUIRED = tuple(k for k in _LAYOUT if k != "images")  # a task's dataset: with the simulator states for RSI
+TRANSITION_KEYS = ("obs", "actions", "rewards", "terminated", "truncated")
+"""What a ``kind: transitions`` dataset holds (a test env's, :func:`from_transitions`: no simulator)."""
+
+
+def required_arrays(manifest: dict) -> tuple[str, ...]:
+    return TRANSITION_KEYS if manifest.get("kind") == "transitions" else REQUIRED
 
 
 def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> None:
@@ -296,9 +332,10 @@ def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> 
     its dtype, and its values (actions in [-1, 1], finite floats): one-line DatasetError naming
     ``source`` and the array. A generated dataset always passes; this catches edited files, whose
     sha256 and manifest may have been rewritten to match."""
-    missing = [k for k in REQUIRED if k not in arrays]
+    required = required_arrays(manifest)
+    missing = [k for k in required if k not in arrays]
     if missing:
-        raise DatasetError(f"{source}: array {missing[0]} is missing (a dataset holds {', '.join(REQUIRED)})")
+        raise DatasetError(f"{source}: array {missing[0]} is missing (a dataset holds {', '.join(required)})")
     j, t = manifest.get("episodes"), manifest.get("horizon")
     if not isinstance(j, int) or not isinstance(t, int) or j < 1 or t < 1:
         raise DatasetError(f"{source}: the manifest's episodes ({j!r}) and horizon ({t!r}) must be integers >= 1")
@@ -315,6 +352,8 @@ def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> 
         if values == "unit" and v.size and float(np.max(np.abs(v))) > 1.0:
             raise DatasetError(f"{source}: array {k} has values up to {float(np.max(np.abs(v))):.4g} in magnitude; "
                                "actions must be in [-1, 1]")
+    if "particle_q" not in required:
+        return
     n = arrays["particle_q"].shape[2] if arrays["particle_q"].ndim > 2 else -1
     for k, have in (("particle_qd", arrays["particle_qd"].shape[2:3]), ("inv_mass", arrays["inv_mass"].shape[1:2])):
         if have != (n,):
@@ -354,4 +393,4 @@ def with_demos(params: EnvParams, data: Dataset, max_episodes: int | None = None
 
 
 __all__ = ["FORMAT_VERSION", "Dataset", "DatasetError", "check_arrays", "env_hash", "generate", "load", "rsi_demos",
-           "save", "summary", "with_demos"]
+           "from_transitions", "save", "summary", "with_demos"]

@@ -551,45 +551,6 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
 
 
 # ------------------------------------------------------------------------------------------------
-def save_demos(path: str, demos: Transition) -> None:
-    """Store demonstration transitions as an .npz (flat field names)."""
-    arrays = {"obs_state": demos.obs.state, "action": demos.action, "reward": demos.reward,
-              "next_obs_state": demos.next_obs.state, "terminated": demos.terminated,
-              "truncated": demos.truncated}
-    if demos.obs.image is not None:
-        arrays.update(obs_image=demos.obs.image, next_obs_image=demos.next_obs.image)
-    np.savez(path, **{k: np.asarray(v) for k, v in arrays.items()})
-
-
-DEMO_KEYS = ("obs_state", "action", "reward", "next_obs_state", "terminated", "truncated")
-
-
-def load_demos(path: str) -> Transition:
-    """Read :func:`save_demos`' .npz (no pickle); one-line ValueError for a missing, unreadable or
-    incomplete file (:func:`check_demos` then checks its contents against the env)."""
-    import zipfile
-
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            d = {k: f[k] for k in f.files}
-    except FileNotFoundError:
-        raise ValueError(f"demos_path {path}: file not found") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
-        raise ValueError(f"demos_path {path}: unreadable ({type(err).__name__}: {err})") from None
-    missing = [k for k in DEMO_KEYS if k not in d]
-    if missing:
-        raise ValueError(f"demos_path {path}: array {missing[0]} is missing (holds {', '.join(sorted(d))})")
-    if ("obs_image" in d) != ("next_obs_image" in d):
-        raise ValueError(f"demos_path {path}: array {'next_obs_image' if 'obs_image' in d else 'obs_image'} is missing")
-    n = d["action"].shape[0]
-    nxt = Observation(state=d["next_obs_state"], image=d.get("next_obs_image"))
-    return Transition(obs=Observation(state=d["obs_state"], image=d.get("obs_image")), action=d["action"],
-                      reward=d["reward"], next_obs=nxt,
-                      terminated=d["terminated"].astype(bool), truncated=d["truncated"].astype(bool),
-                      is_demo=np.ones(n, bool))
-
-
-# ------------------------------------------------------------------------------------------------
 def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None):
     """``(env, params)`` by name: :func:`dmfd_jax.env.make` (the tasks and the probe test envs) with
     its error cut to one line."""
@@ -603,26 +564,27 @@ def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None
 def get_demos(config: TrainConfig, env, params, key=None):
     """``(demos, params)``: demo transitions for the buffer, and ``params`` with the RSI references.
 
-    * probe envs: ``config.demos_path`` (.npz of :func:`save_demos`) or ``demo_episodes`` generated
-      with ``env.expert_action``; the RSI bank is rebuilt from them.
+    * probe envs: a :mod:`dmfd_jax.demos` dataset (:func:`dmfd_jax.tasks.probe.dataset`) loaded from
+      ``config.demos_path`` or ``demo_episodes`` generated with ``env.expert_action``; the RSI bank is
+      rebuilt from them.
     * the real tasks: a :mod:`dmfd_jax.demos` dataset loaded from ``config.demos_path`` (checked
       against the env) or generated with the task's expert; ``demos.with_demos`` adds RSI/IR.
     ``(None, params)`` when the preset uses no demos."""
     if not config.use_demos:
         return None, params
     key = jax.random.PRNGKey(config.seed + 104729) if key is None else key
+    from . import demos as demos_lib
+
     if config.env in PROBE_ENVS:
         from .tasks.probe import collect_demos, rsi_bank_from_demos
 
         if config.demos_path:
-            demos = load_demos(config.demos_path)
+            demos = transitions_from_dataset(demos_lib.load(config.demos_path, env=env))
         else:
             demo_env = dataclasses.replace(env, num_envs=min(max(config.demo_episodes, 1), 256))
             demos = jax.device_get(collect_demos(demo_env, params, key, max(config.demo_episodes, 1)))
         check_demos(demos, env, config.demos_path or "generated demos")
         return repeat_demos(demos, config.demo_copies), rsi_bank_from_demos(env, demos)
-    from . import demos as demos_lib
-
     if config.demos_path:
         data = demos_lib.load(config.demos_path, env=env)
     else:

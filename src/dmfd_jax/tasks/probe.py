@@ -69,6 +69,11 @@ class ProbeEnv:
     def action_dim(self) -> int:
         return self.dim
 
+    def dataset_key(self) -> dict:
+        """What a demonstration dataset of this env must match (:func:`dmfd_jax.demos.env_hash`)."""
+        return {"probe": {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                          if f.name not in ("num_envs", "obs_mode", "obs_modes")}}
+
     @property
     def state_dim(self) -> int:
         return 2 * self.dim + 1
@@ -193,6 +198,16 @@ def _collect(env, policy, rounds: int, params, key) -> Transition:
     trs = jax.vmap(one_round)(jax.random.split(key, rounds))  # [R, T, E, ...]
     # episode order: [R, E, T] -> rows
     return jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[3:]), trs)
+
+
+def dataset(env: ProbeEnv, demos: Transition):
+    """:func:`collect_demos`' transitions as a :mod:`dmfd_jax.demos` dataset (``demos.save`` writes it;
+    ``TrainConfig.demos_path`` reads it back)."""
+    from .. import demos as demos_lib
+
+    name = "probe" if "image" in env.obs_modes else "probe_state"
+    return demos_lib.from_transitions(demos, env.horizon, {"env": name, "env_hash": demos_lib.env_hash(env),
+                                                           "obs_mode": env.obs_mode})
 
 
 def rsi_bank_from_demos(env: ProbeEnv, demos: Transition) -> ProbeParams:
