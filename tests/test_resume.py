@@ -23,8 +23,8 @@ ARGS = ["--env", "probe", "--num-envs", "4", "--total-env-steps", "24", "--chunk
 # itself inside the checkpoint save of that step: after Orbax wrote the step, before its manifest.
 SCRIPT = r'''
 import os, signal, sys
+import importlib.util
 import jax, numpy as np, tyro
-sys.path.insert(0, sys.argv[1])
 import dmfd_jax.train as T
 from dmfd_jax import checkpoint as C
 kill_at = int(os.environ.get("KILL_AT", "-1"))
@@ -40,7 +40,10 @@ def train(*a, **k):
     np.savez(sys.argv[2], *[np.asarray(x) for x in jax.tree.leaves(jax.device_get(r.runner))])
     return r
 T.train = train
-from train import main
+spec = importlib.util.spec_from_file_location("exp_train", os.path.join(sys.argv[1], "train.py"))
+script = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(script)
+main = script.main
 main(tyro.cli(T.TrainConfig, args=sys.argv[3:]))
 '''
 
