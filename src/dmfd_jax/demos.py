@@ -39,17 +39,15 @@ a mismatched env, a truncated or a corrupted file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import os
 import time
-import zipfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .archive import array_entries, read_npz, write_npz
 from .sim import Model
 from .stats import describe
 from .tasks.base import Demos, EnvParams, TaskEnv
@@ -240,20 +238,11 @@ def _paths(path) -> tuple[Path, Path]:
     return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
 
 
-def _sha256(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).view(np.uint8).reshape(-1).data).hexdigest()
-
-
 def save(data: Dataset, path) -> tuple[Path, Path]:
     """Write ``<path>.npz`` (uncompressed, no pickle) and ``<path>.json`` (the manifest)."""
     npz, man = _paths(path)
-    npz.parent.mkdir(parents=True, exist_ok=True)
-    tmp = npz.with_name(npz.name + ".tmp.npz")
-    np.savez(tmp, **data.arrays)
-    os.replace(tmp, npz)
-    manifest = {**data.meta, "npz_bytes": npz.stat().st_size,
-                "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype), "sha256": _sha256(v)}
-                           for k, v in data.arrays.items()}}
+    write_npz(npz, data.arrays)
+    manifest = {**data.meta, "npz_bytes": npz.stat().st_size, "arrays": array_entries(data.arrays)}
     man.write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return npz, man
 
@@ -290,21 +279,7 @@ def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
     size = npz.stat().st_size
     if "npz_bytes" in manifest and size != manifest["npz_bytes"]:
         raise DatasetError(f"{npz}: truncated or overwritten: {size} bytes, the manifest says {manifest['npz_bytes']}")
-    try:
-        with np.load(npz, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
-        raise DatasetError(f"{npz}: truncated or corrupted ({type(err).__name__}: {err})") from None
-    want_arrays = manifest.get("arrays", {})
-    if set(arrays) != set(want_arrays):
-        raise DatasetError(f"{npz}: holds arrays {sorted(arrays)}, the manifest lists {sorted(want_arrays)}")
-    for k, v in arrays.items():
-        w = want_arrays[k]
-        if list(v.shape) != w["shape"] or str(v.dtype) != w["dtype"]:
-            raise DatasetError(f"{npz}: array {k} is {v.dtype}{list(v.shape)}, the manifest says "
-                               f"{w['dtype']}{w['shape']}")
-        if verify and _sha256(v) != w["sha256"]:
-            raise DatasetError(f"{npz}: array {k} is corrupted (sha256 mismatch)")
+    arrays = read_npz(npz, manifest.get("arrays", {}), DatasetError, verify)
     check_arrays(arrays, manifest, str(npz))
     meta = {k: v for k, v in manifest.items() if k not in ("arrays", "npz_bytes")}
     return Dataset(arrays=arrays, meta=meta)

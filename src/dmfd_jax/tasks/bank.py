@@ -10,17 +10,16 @@ mismatched or damaged file is regenerated. The directory is ``$DMFD_CACHE`` if s
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
 import warnings
-import zipfile
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
+from ..archive import array_entries, read_npz, write_npz
 from ..sim import Model, SimState
 from .base import Bank, Task
 from .spec import digest
@@ -55,18 +54,10 @@ def _unflatten(arrays: dict[str, np.ndarray], nx: int, ny: int) -> Bank:
     return Bank(sim=SimState(**s), model=Model(**m, nx=nx, ny=ny))
 
 
-def array_sha256(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).view(np.uint8).reshape(-1).data).hexdigest()
-
-
 def save(bank: Bank, path: Path, meta: dict) -> None:
     arrays = _flatten(bank)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    manifest = {**meta, "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype), "sha256": array_sha256(v)}
-                                   for k, v in arrays.items()}}
-    os.replace(tmp, path)
+    write_npz(path, arrays)
+    manifest = {**meta, "arrays": array_entries(arrays)}
     path.with_suffix(".json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
 
 
@@ -79,19 +70,7 @@ def load(path: Path, expect_hash: str, nx: int, ny: int) -> Bank:
         raise ValueError(f"{man_path}: unreadable manifest ({err})") from None
     if manifest.get("hash") != expect_hash:
         raise ValueError(f"{path}: spec hash {manifest.get('hash')!r} != expected {expect_hash!r}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ValueError(f"{path}: truncated or corrupted ({err})") from None
-    want = manifest.get("arrays", {})
-    if set(want) != set(arrays):
-        raise ValueError(f"{path}: arrays {sorted(arrays)} != manifest {sorted(want)}")
-    for k, v in arrays.items():
-        w = want[k]
-        if list(v.shape) != w["shape"] or str(v.dtype) != w["dtype"] or array_sha256(v) != w["sha256"]:
-            raise ValueError(f"{path}: array {k} does not match its manifest (shape, dtype or checksum)")
-    return _unflatten(arrays, nx, ny)
+    return _unflatten(read_npz(path, manifest.get("arrays", {})), nx, ny)
 
 
 def load_or_generate(task: Task, size: int | None = None, directory=None, backend: str = "warp",
