@@ -19,7 +19,7 @@ from helpers import load_script, probe_setup, small_config
 from dmfd_jax.agents import AgentConfig
 from dmfd_jax.checkpoint import Checkpointer, CheckpointError
 from dmfd_jax.tasks.probe import make_probe
-from dmfd_jax.train import TrainConfig, evaluate_policy, make_train, resolve_config, rsi_mask, train
+from dmfd_jax.train import TrainConfig, evaluate_policy, jitted_train, make_train, resolve_config, rsi_mask, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -106,8 +106,6 @@ def test_image_mode_runs():
 def test_retrace_guard():
     """train_chunk is wrapped in a retrace guard (max_traces, n=1): repeated chunks and a second run
     handed the same trainer reuse one compiled program."""
-    from dmfd_jax.train import jitted_train
-
     c = small_config(total_env_steps=600, checkpoint_every=0)
     env, params, demos = probe_setup(c)
     trainer = jitted_train(c, env)
@@ -128,11 +126,12 @@ def test_retrace_guard():
 def test_bitwise_resume(tmp_path):
     c = small_config(total_env_steps=800, chunk_env_steps=200, checkpoint_every=200)
     env, params, demos = probe_setup(c)
-    full = train(c, env, params, demos, checkpointer=Checkpointer(tmp_path / "a"))
+    trainer = jitted_train(c, env)  # the three runs share one set of compiled programs
+    full = train(c, env, params, demos, checkpointer=Checkpointer(tmp_path / "a"), trainer=trainer)
     ck = Checkpointer(tmp_path / "b", max_to_keep=2)
-    part = train(c, env, params, demos, checkpointer=ck, stop_after_chunks=2)  # "interrupted" after 400 steps
+    part = train(c, env, params, demos, checkpointer=ck, stop_after_chunks=2, trainer=trainer)  # "interrupted"
     assert part.chunks_done == 2 and ck.latest_step() == 400
-    resumed = train(c, env, params, demos, checkpointer=Checkpointer(tmp_path / "b", max_to_keep=2))
+    resumed = train(c, env, params, demos, checkpointer=Checkpointer(tmp_path / "b", max_to_keep=2), trainer=trainer)
     assert resumed.chunks_done == 4
     for a, b in zip(jax.tree.leaves(full.runner), jax.tree.leaves(resumed.runner), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
