@@ -39,20 +39,20 @@ a mismatched env, a truncated or a corrupted file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import os
 import time
-import zipfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .archive import array_entries, read_npz, write_npz
 from .sim import Model
+from .stats import describe
 from .tasks.base import Demos, EnvParams, TaskEnv
 from .tasks.spec import digest, spec_hash
+from .types import Transition
 
 FORMAT_VERSION = 1
 STATE_KEYS = ("particle_q", "particle_qd", "picker_q", "held")
@@ -63,7 +63,10 @@ class DatasetError(ValueError):
 
 
 def env_hash(env: TaskEnv) -> str:
-    """What a dataset must match: the spec (with the env's actual horizon) and the grid."""
+    """What a dataset must match: the spec (with the env's actual horizon) and the grid; for a test env
+    without a spec (:mod:`dmfd_jax.tasks.probe`), its ``dataset_key()``."""
+    if not hasattr(env, "spec"):
+        return digest({"env": env.dataset_key(), "format": FORMAT_VERSION})
     spec = dataclasses.replace(env.spec, horizon=env.horizon)
     return digest({"spec": spec_hash(spec), "grid": [env.task.nx, env.task.ny], "format": FORMAT_VERSION})
 
@@ -99,6 +102,28 @@ class Dataset:
             out["image"] = flat(a["images"][:, :-1])
             out["next_image"] = flat(a["images"][:, 1:])
         return out
+
+
+def from_transitions(demos: Transition, horizon: int, meta: dict) -> Dataset:
+    """A ``kind: transitions`` dataset (no simulator states: a test env's, which rebuilds its RSI states
+    from the observations) from flat rows [J T, ...] in episode order, each episode ``horizon`` steps.
+    ``meta`` adds to the manifest (``env``, ``env_hash``, ``obs_mode``)."""
+    a = {k: np.asarray(v) for k, v in (("state", demos.obs.state), ("next", demos.next_obs.state),
+                                        ("actions", demos.action), ("rewards", demos.reward),
+                                        ("terminated", demos.terminated), ("truncated", demos.truncated))}
+    n = a["actions"].shape[0]
+    if n == 0 or n % horizon:
+        raise ValueError(f"{n} transition rows are not whole episodes of {horizon} steps")
+    j = n // horizon
+    ep = lambda x: x.reshape((j, horizon) + x.shape[1:])  # noqa: E731
+    arrays = {"obs": np.concatenate([ep(a["state"]), ep(a["next"])[:, -1:]], 1).astype(np.float32),
+              "actions": ep(a["actions"]).astype(np.float32), "rewards": ep(a["rewards"]).astype(np.float32),
+              "terminated": ep(a["terminated"]).astype(bool), "truncated": ep(a["truncated"]).astype(bool)}
+    if demos.obs.image is not None:
+        arrays["images"] = np.concatenate([ep(np.asarray(demos.obs.image)),
+                                           ep(np.asarray(demos.next_obs.image))[:, -1:]], 1)
+    return Dataset(arrays=arrays, meta={"format_version": FORMAT_VERSION, "kind": "transitions", "episodes": j,
+                                        "horizon": int(horizon), **meta})
 
 
 # ------------------------------------------------------------------------------------------
@@ -195,10 +220,10 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
 
 
 def summary(x) -> dict:
-    """mean, std, median and quartiles (the paper's evaluation statistics)."""
-    x = np.asarray(x, np.float64)
-    return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
-            "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+    """mean, std, median and quartiles (:func:`dmfd_jax.stats.describe`), the quartiles named p25 / p75
+    as the dataset manifests and experiments/results/experts.json store them."""
+    d = describe(x)
+    return {"mean": d["mean"], "std": d["std"], "median": d["median"], "p25": d["q25"], "p75": d["q75"]}
 
 
 # ------------------------------------------------------------------------------------------
@@ -213,20 +238,11 @@ def _paths(path) -> tuple[Path, Path]:
     return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
 
 
-def _sha256(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).view(np.uint8).reshape(-1).data).hexdigest()
-
-
 def save(data: Dataset, path) -> tuple[Path, Path]:
     """Write ``<path>.npz`` (uncompressed, no pickle) and ``<path>.json`` (the manifest)."""
     npz, man = _paths(path)
-    npz.parent.mkdir(parents=True, exist_ok=True)
-    tmp = npz.with_name(npz.name + ".tmp.npz")
-    np.savez(tmp, **data.arrays)
-    os.replace(tmp, npz)
-    manifest = {**data.meta, "npz_bytes": npz.stat().st_size,
-                "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype), "sha256": _sha256(v)}
-                           for k, v in data.arrays.items()}}
+    write_npz(npz, data.arrays)
+    manifest = {**data.meta, "npz_bytes": npz.stat().st_size, "arrays": array_entries(data.arrays)}
     man.write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return npz, man
 
@@ -246,6 +262,10 @@ def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
                            f"this code reads {FORMAT_VERSION}")
     if env is not None:
         want = env_hash(env)
+        if manifest.get("env_hash") != want and not hasattr(env, "task"):
+            raise DatasetError(f"{npz}: made for env {manifest.get('env')!r} (horizon {manifest.get('horizon')}, "
+                               f"hash {str(manifest.get('env_hash'))[:12]}), not for this {type(env).__name__} "
+                               f"(horizon {env.horizon}, hash {want[:12]})")
         if manifest.get("env_hash") != want:
             raise DatasetError(
                 f"{npz}: made for env {manifest.get('env')!r} (horizon {manifest.get('horizon')}, grid "
@@ -259,21 +279,7 @@ def load(path, env: TaskEnv | None = None, verify: bool = True) -> Dataset:
     size = npz.stat().st_size
     if "npz_bytes" in manifest and size != manifest["npz_bytes"]:
         raise DatasetError(f"{npz}: truncated or overwritten: {size} bytes, the manifest says {manifest['npz_bytes']}")
-    try:
-        with np.load(npz, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
-        raise DatasetError(f"{npz}: truncated or corrupted ({type(err).__name__}: {err})") from None
-    want_arrays = manifest.get("arrays", {})
-    if set(arrays) != set(want_arrays):
-        raise DatasetError(f"{npz}: holds arrays {sorted(arrays)}, the manifest lists {sorted(want_arrays)}")
-    for k, v in arrays.items():
-        w = want_arrays[k]
-        if list(v.shape) != w["shape"] or str(v.dtype) != w["dtype"]:
-            raise DatasetError(f"{npz}: array {k} is {v.dtype}{list(v.shape)}, the manifest says "
-                               f"{w['dtype']}{w['shape']}")
-        if verify and _sha256(v) != w["sha256"]:
-            raise DatasetError(f"{npz}: array {k} is corrupted (sha256 mismatch)")
+    arrays = read_npz(npz, manifest.get("arrays", {}), DatasetError, verify)
     check_arrays(arrays, manifest, str(npz))
     meta = {k: v for k, v in manifest.items() if k not in ("arrays", "npz_bytes")}
     return Dataset(arrays=arrays, meta=meta)
@@ -287,7 +293,13 @@ _LAYOUT = {
     "particle_q": ("T", "float32", "finite"), "particle_qd": ("T", "float32", "finite"),
     "picker_q": ("T", "float32", "finite"), "held": ("T", "int32", None), "inv_mass": ("", "float32", "finite"),
 }
-REQUIRED = tuple(k for k in _LAYOUT if k != "images")
+REQUIRED = tuple(k for k in _LAYOUT if k != "images")  # a task's dataset: with the simulator states for RSI
+TRANSITION_KEYS = ("obs", "actions", "rewards", "terminated", "truncated")
+"""What a ``kind: transitions`` dataset holds (a test env's, :func:`from_transitions`: no simulator)."""
+
+
+def required_arrays(manifest: dict) -> tuple[str, ...]:
+    return TRANSITION_KEYS if manifest.get("kind") == "transitions" else REQUIRED
 
 
 def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> None:
@@ -295,9 +307,10 @@ def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> 
     its dtype, and its values (actions in [-1, 1], finite floats): one-line DatasetError naming
     ``source`` and the array. A generated dataset always passes; this catches edited files, whose
     sha256 and manifest may have been rewritten to match."""
-    missing = [k for k in REQUIRED if k not in arrays]
+    required = required_arrays(manifest)
+    missing = [k for k in required if k not in arrays]
     if missing:
-        raise DatasetError(f"{source}: array {missing[0]} is missing (a dataset holds {', '.join(REQUIRED)})")
+        raise DatasetError(f"{source}: array {missing[0]} is missing (a dataset holds {', '.join(required)})")
     j, t = manifest.get("episodes"), manifest.get("horizon")
     if not isinstance(j, int) or not isinstance(t, int) or j < 1 or t < 1:
         raise DatasetError(f"{source}: the manifest's episodes ({j!r}) and horizon ({t!r}) must be integers >= 1")
@@ -314,6 +327,8 @@ def check_arrays(arrays: dict[str, np.ndarray], manifest: dict, source: str) -> 
         if values == "unit" and v.size and float(np.max(np.abs(v))) > 1.0:
             raise DatasetError(f"{source}: array {k} has values up to {float(np.max(np.abs(v))):.4g} in magnitude; "
                                "actions must be in [-1, 1]")
+    if "particle_q" not in required:
+        return
     n = arrays["particle_q"].shape[2] if arrays["particle_q"].ndim > 2 else -1
     for k, have in (("particle_qd", arrays["particle_qd"].shape[2:3]), ("inv_mass", arrays["inv_mass"].shape[1:2])):
         if have != (n,):
@@ -353,4 +368,4 @@ def with_demos(params: EnvParams, data: Dataset, max_episodes: int | None = None
 
 
 __all__ = ["FORMAT_VERSION", "Dataset", "DatasetError", "check_arrays", "env_hash", "generate", "load", "rsi_demos",
-           "save", "summary", "with_demos"]
+           "from_transitions", "save", "summary", "with_demos"]

@@ -29,8 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ..buffer import Transition
-from ..env import Observation, TimeStep
+from ..types import Observation, TimeStep, Transition
 
 
 @struct.dataclass
@@ -69,6 +68,11 @@ class ProbeEnv:
     @property
     def action_dim(self) -> int:
         return self.dim
+
+    def dataset_key(self) -> dict:
+        """What a demonstration dataset of this env must match (:func:`dmfd_jax.demos.env_hash`)."""
+        return {"probe": {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                          if f.name not in ("num_envs", "obs_mode", "obs_modes")}}
 
     @property
     def state_dim(self) -> int:
@@ -196,6 +200,16 @@ def _collect(env, policy, rounds: int, params, key) -> Transition:
     return jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[3:]), trs)
 
 
+def dataset(env: ProbeEnv, demos: Transition):
+    """:func:`collect_demos`' transitions as a :mod:`dmfd_jax.demos` dataset (``demos.save`` writes it;
+    ``TrainConfig.demos_path`` reads it back)."""
+    from .. import demos as demos_lib
+
+    name = "probe" if "image" in env.obs_modes else "probe_state"
+    return demos_lib.from_transitions(demos, env.horizon, {"env": name, "env_hash": demos_lib.env_hash(env),
+                                                           "obs_mode": env.obs_mode})
+
+
 def rsi_bank_from_demos(env: ProbeEnv, demos: Transition) -> ProbeParams:
     """Reference states for RSI from demo observations (the probe's reduced state is invertible)."""
     st = demos.obs.state
@@ -208,7 +222,8 @@ def make_probe(num_envs: int = 4, obs_mode: str = "state", *, demo_episodes: int
                **kwargs: Any) -> tuple[ProbeEnv, ProbeParams]:
     """``(env, params)`` with an RSI bank built from ``demo_episodes`` expert episodes."""
     if obs_mode not in ("state", "image"):
-        raise ValueError(f"probe: obs_mode must be 'state' or 'image', got {obs_mode!r}")
+        modes = kwargs.get("obs_modes", ("state", "image"))
+        raise ValueError(f"probe: obs_mode must be {' or '.join(map(repr, modes))}, got {obs_mode!r}")
     env = ProbeEnv(num_envs=num_envs, obs_mode=obs_mode, **kwargs)
     # the expert's states in closed form (NumPy: no compilation for a test fixture)
     rng = np.random.default_rng(seed + 12345)
