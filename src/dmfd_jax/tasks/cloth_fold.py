@@ -324,8 +324,8 @@ class ClothFold(Task):
             return (d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-9))[:, None]
 
         def offset(env_state):
-            # picker - particle at the grasp: above and a little outside the edge, so the picker
-            # trails the particle and reaches ``plan.out`` further at the end of the fold
+            # picker - particle at the grasp: above and ``plan.out`` outside the edge, so the picker trails
+            # the particle and reaches ``plan.out`` further at the end of the fold (CLOTH_FOLD_PLAN: 0)
             return plan.out * outward(env_state) + jnp.asarray([0.0, 1.0, 0.0]) * jnp.sqrt(up**2 - plan.out**2)
 
         def grasp_fn(env_state):
