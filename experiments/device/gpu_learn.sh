@@ -2,17 +2,23 @@
 # Issue 12 section 4 on the GPU machine (after .devwarp/b/unpack.sh): Cloth Fold Diagonal Unpinned from
 # images, the paper's budget (1024-wide nets, x50 rewards, no offline phase), 3 seeds, 60,000 env steps (the
 # paper's real-robot checkpoint). Deviations, named: DEMOS (default 2000, not 8000, to fit one 10-minute
-# command) DART-noised at 0.08 (the paper's demos are noise-free).
-#   COMMIT=<sha> bash experiments/device/gpu_learn.sh
+# command) DART-noised at 0.08 (the paper's demos are noise-free). Extra arguments go to train.py (they win).
+#   COMMIT=<sha> NAME=diag_image_60k bash experiments/device/gpu_learn.sh [--reward-norm True ...]
+# The run folder lives under /tmp (its checkpoint holds the image replay buffer, gigabytes); its logs,
+# curves and final_eval.json are copied to $OUT.
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+NAME=${NAME:-diag_image_60k}
+RUN=/tmp/runs/$NAME
 if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
 timeout ${LIMIT:-540} python3 experiments/train.py --env cloth_fold_diag --obs-mode image --algo dmfd --budget paper \
-  --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 20000 --demo-episodes "${DEMOS:-2000}" \
-  --demo-noise 0.08 --run-dir "$OUT/diag_image_60k" --no-progress --no-gif 2>&1 | tail -n 20
-echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown}" | tee "$OUT/wall.txt"
+  --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 --demo-episodes "${DEMOS:-2000}" \
+  --demo-noise 0.08 --run-dir "$RUN" --no-progress --no-gif "$@" 2>&1 | tee "$OUT/$NAME.log" | tail -n 30
+echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} args $*" | tee "$OUT/$NAME.wall.txt"
+mkdir -p "$OUT/$NAME"
+find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;
