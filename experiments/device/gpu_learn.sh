@@ -3,7 +3,7 @@
 # images, the paper's budget (1024-wide nets, x50 rewards, no offline phase), 3 seeds, 60,000 env steps (the
 # paper's real-robot checkpoint). Deviations, named: DEMOS (default 2000, not 8000, to fit one 10-minute
 # command) DART-noised at 0.08 (the paper's demos are noise-free). Extra arguments go to train.py (they win).
-#   COMMIT=<sha> NAME=diag_image_60k bash experiments/device/gpu_learn.sh [--reward-norm True ...]
+#   COMMIT=<sha> NAME=diag_image_60k [ENV=cloth_fold_diag OBS=image] bash experiments/device/gpu_learn.sh [--reward-norm True ...]
 # The run folder lives under /tmp (its checkpoint holds the image replay buffer, gigabytes); its logs,
 # curves and final_eval.json are copied to $OUT.
 set -uo pipefail
@@ -16,7 +16,7 @@ if [[ -d .devwarp/py ]]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
-timeout ${LIMIT:-540} python3 experiments/train.py --env cloth_fold_diag --obs-mode image --algo dmfd --budget paper \
+timeout ${LIMIT:-540} python3 experiments/train.py --env "${ENV:-cloth_fold_diag}" --obs-mode "${OBS:-image}" --algo dmfd --budget paper \
   --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 --demo-episodes "${DEMOS:-2000}" \
   --demo-noise 0.08 --run-dir "$RUN" --no-progress --no-gif "$@" 2>&1 | tee "$OUT/$NAME.log" | tail -n 30
 echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} args $*" | tee "$OUT/$NAME.wall.txt"

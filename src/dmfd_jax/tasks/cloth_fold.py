@@ -96,6 +96,7 @@ class FoldPlan:
     rise: float = 0.5            # normalised upward speed after release
     tol: float = 2e-3            # position tolerance of the approach phases (m)
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
+    press: float = 0.0           # descend this far below the grasp point with the flag up (m); 0: flag at GRASP
 
 
 def arc_point(start, end, u, y_max, lift=0.0):
@@ -135,6 +136,10 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         low, high = model.picker_low[:, None], model.picker_high[:, None]
         grasp = jnp.clip(grasp_fn(env_state), low, high)
         over = grasp.at[..., 1].set(jnp.maximum(grasp[..., 1], plan.hover))
+        # ``press``: the descent ends below the grasp point with the flag up. The simulator tries the grasp at
+        # every simulator step while the flag is up, so a picker a few millimetres too high still grasps on
+        # the way down; a flag raised only at the grasp point needs the height right to the reach's margin.
+        grasp = jnp.clip(grasp.at[..., 1].add(-plan.press), low, high)
         # PHASE TRANSITIONS (evaluated on the current state)
         phase, k = es.phase, es.k
         xz_ok = jnp.all(jnp.linalg.norm((over - pk)[..., [0, 2]], axis=-1) < plan.tol, axis=-1)
@@ -160,7 +165,7 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         target = jnp.where((nxt == FOLD)[:, None, None], wp, target)
         move = move_towards(target, pk, cfg)
         move = jnp.where((nxt == RELEASE)[:, None, None], jnp.asarray([0.0, plan.rise, 0.0]), move)
-        hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD)
+        hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD) | ((nxt == DESCEND) & (plan.press > 0))
         pick = jnp.broadcast_to(jnp.where(hold, 1.0, -1.0)[:, None, None], (e, p, 1))
         return (es.replace(phase=nxt, k=k + 1, start=start, end=end, steps=steps),
                 jnp.concatenate([move, pick], -1).reshape(e, 4 * p))
