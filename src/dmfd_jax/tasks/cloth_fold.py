@@ -144,6 +144,8 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         phase, k = es.phase, es.k
         xz_ok = jnp.all(jnp.linalg.norm((over - pk)[..., [0, 2]], axis=-1) < plan.tol, axis=-1)
         at_grasp = jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < (plan.grasp_tol or plan.tol), axis=-1)
+        if plan.press > 0:  # the descent ends at the pressed height, whatever the horizontal tolerance
+            at_grasp = at_grasp & jnp.all(jnp.abs((grasp - pk)[..., 1]) < 0.25 * plan.press, axis=-1)
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
         nxt = jnp.where((nxt == DESCEND) & at_grasp, GRASP, nxt)
         start_fold = phase == GRASP
