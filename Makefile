@@ -16,9 +16,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The whole CPU-backend suite (what CI runs).
+# The whole CPU-backend suite (what CI runs): one worker per core, each test file on one worker (files share
+# compiled programs and fixtures), the slowest tests listed at the end. TEST_JOBS=0 runs in this process.
+TEST_JOBS ?= auto
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest tests
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest tests -n $(TEST_JOBS) --dist loadfile --durations=20
 
 # Skip the longer physical-behaviour tests.
 test-fast: $(STAMP)

@@ -22,9 +22,10 @@ def array_entries(arrays: dict[str, np.ndarray]) -> dict:
 
 
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``np.savez`` to a temporary file, then renamed: a crash never leaves a half-written ``path``."""
+    """``np.savez`` to a temporary file, then renamed: a crash never leaves a half-written ``path``, and two
+    processes writing the same cache entry at once (parallel test workers, two runs) never mix their bytes."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
 
