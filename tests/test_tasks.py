@@ -333,3 +333,37 @@ def test_cloth_fold_expert_reaches_target(cache):
 def test_diagonal_expert_reaches_target(name, target, cache):
     p = _expert_p_hat(name, 1, cache)
     assert p.mean() >= target - 0.02
+
+
+@pytest.mark.parametrize("press", [0.0, 0.012])
+def test_diagonal_expert_grasps_on_a_pressing_descent(press, cache, monkeypatch):
+    """With ``press`` the first flag-up action moves the picker down by the press (so an imitating policy a
+    few millimetres too high still grasps on the way down); without it the flag rises with no descent."""
+    import dataclasses
+
+    from dmfd_jax.tasks import cloth_fold_diag
+
+    monkeypatch.setattr(cloth_fold_diag, "UNPINNED_PLAN", dataclasses.replace(cloth_fold_diag.UNPINNED_PLAN,
+                                                                               press=press))
+    e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, cache_dir=cache)
+    expert = e.expert
+    state, _ = e.reset(jax.random.PRNGKey(0), params)
+    es = expert.init(state, params)
+    step = jax.jit(lambda k, s, a: e.step(k, s, a, params))
+    reach = e.task.sim_config.steps_per_action * e.task.sim_config.picker_speed
+    for t in range(20):
+        es, action = expert.act(jax.random.PRNGKey(t), es, state, params)
+        a = np.asarray(action).reshape(-1, 4)
+        if a[0, 3] > 0:
+            break
+        state, _ = step(jax.random.PRNGKey(t), state, action)
+    else:
+        pytest.fail("the expert never raised the pick flag")
+    y0 = float(state.sim.picker_q[0, 0, 1])
+    state, _ = step(jax.random.PRNGKey(99), state, action)
+    assert int(state.sim.held[0, 0]) >= 0, "the flag-up step did not grasp"
+    dy = float(state.sim.picker_q[0, 0, 1]) - y0
+    if press:
+        assert a[0, 1] < 0 and dy == pytest.approx(a[0, 1] * reach, abs=1e-4) and dy < -0.5 * press
+    else:
+        assert abs(dy) < 2e-3
