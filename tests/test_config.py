@@ -31,6 +31,15 @@ def test_an_explicit_default_wins_over_budget_and_preset():
     assert sac.agent.actor_lr == 1e-3 and sac.agent.batch_size == 128  # the preset's, not the budget's
 
 
+def test_rope_demo_noise_only_while_holding_on_the_cpu_budget():
+    cpu = resolve_config(TrainConfig(env="straighten_rope", budget="cpu"))
+    assert cpu.demo_noise > 0 and cpu.demo_noise_holding and cpu.offline_updates > 0
+    paper = resolve_config(TrainConfig(env="straighten_rope", budget="paper"))
+    assert paper.demo_noise == 0.0 and not paper.demo_noise_holding and paper.demo_episodes == 8000
+    cloth = resolve_config(TrainConfig(env="cloth_fold_diag", budget="cpu"))
+    assert cloth.demo_noise > 0 and not cloth.demo_noise_holding  # the cloth tasks keep noise on every move
+
+
 def test_an_unresolved_agent_config_is_refused():
     from dmfd_jax.agents.dmfd import make_agent
 

@@ -141,3 +141,21 @@ def test_dart_noise_moves_only_the_pickers(rope):
         state, ts = env.step(jax.random.key(t), state, b[:2, t], params)
     with pytest.raises(ValueError, match="noise"):
         demos.generate(env, params, jax.random.key(0), 1, noise=-0.1)
+
+
+def test_dart_noise_only_while_holding(cache):
+    env, params = dmfd_env.make("straighten_rope", num_envs=2, horizon=8, bank_size=4, cache_dir=cache)
+    clean = demos.generate(env, params, jax.random.key(0), 3)
+    held = demos.generate(env, params, jax.random.key(0), 3, noise=0.5, noise_holding=True)
+    a, b = clean.arrays["actions"], held.arrays["actions"]
+    assert held.meta["noise_holding"] is True
+    # until a picker first holds a particle the episode is the clean expert's (same key, no noise yet)
+    free = ~(held.arrays["held"] >= 0).any(-1)                     # [J, T]: no picker holds anything
+    first = np.argmin(free, axis=1)                                # the step of the first grasp
+    assert (first > 0).all() and not free[:, -1].any()
+    for j in range(3):
+        np.testing.assert_array_equal(a[j, :first[j]], b[j, :first[j]])
+    # afterwards the moves of a holding picker of env 1 (sigma 0.5) got noise, the grasp flags none
+    pick = np.arange(env.action_dim) % 4 == 3
+    assert not np.allclose(a[1, first[1]:][..., ~pick], b[1, first[1]:][..., ~pick])
+    assert set(np.unique(b[..., pick])) <= {-1.0, 1.0}

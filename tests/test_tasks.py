@@ -322,6 +322,22 @@ def test_rope_expert_reaches_target(cache):
     assert p.mean() >= 0.829 - 0.02 and p.min() > 0.7
 
 
+def test_rope_expert_is_markov_and_lets_go_of_a_wrong_particle(cache):
+    e, params = dmfd_env.make("straighten_rope", num_envs=2, bank_size=4, cache_dir=cache)
+    expert = e.expert
+    state, _ = e.reset(jax.random.key(0), params)
+    s = state.sim
+    grasp_h = e.spec.pickers.radius + e.spec.object.contact_radius + 0.002
+    # picker 0 on the grasp point of end 0 holding it, picker 1 holding a middle particle
+    pk = s.picker_q.at[:, 0].set(s.particle_q[:, 0] + jnp.asarray([0.0, grasp_h, 0.0]))
+    state = state.replace(sim=s.replace(picker_q=pk, held=jnp.asarray([[0, 20], [0, 20]], jnp.int32)))
+    _, a = expert.act(jax.random.key(1), expert.init(state, params), state, params)
+    _, b = expert.act(jax.random.key(2), expert.init(state, params), state, params)
+    np.testing.assert_array_equal(a, b)  # a function of the state alone
+    a = np.asarray(a).reshape(2, 2, 4)
+    assert (a[:, 0, 3] == 1.0).all() and (a[:, 1, 3] == -1.0).all()
+
+
 @pytest.mark.slow
 def test_cloth_fold_expert_reaches_target(cache):
     p = _expert_p_hat("cloth_fold", 4, cache, bank_size=8)

@@ -69,6 +69,10 @@ class TrainConfig:
     demo_noise: float | None = None
     """DART noise of the generated demos: std of the Gaussian added to the expert's executed picker moves,
     spread from 0 to this over each batch (None: the budget's; the paper's demos are noise-free, 0)."""
+    demo_noise_holding: bool | None = None
+    """Put the DART noise (demo_noise) only on the moves of pickers that hold a particle (None: the budget's,
+    else off): the grasp stays the expert's, and the demos show the expert pulling the object back into
+    shape after a perturbed move while holding it, the states an imitating policy drifts into."""
     reward_norm: bool | None = None
     """Divide every reward (demos and online) by the demo transitions' mean |reward|, so returns are O(1)
     and the critic fits within a short run (None: the budget's; the paper keeps the raw x50 rewards). Needs
@@ -148,9 +152,15 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
                        offline_updates=10_000, eval_every=0, eval_episodes=4)
 # Cloth Fold: the same recipe; its starts are random (size, rotation), so all 10 evaluation episodes count.
 _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10)
-# The rope simulates far faster than the cloth on a CPU, so its CPU run can be longer.
-CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=20_000, demo_episodes=64, eval_every=2_000,
-                                              chunk_env_steps=2_000),
+# Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
+# the policy's approach generalises only from many demos; DART noise on the holding pickers alone shows the expert
+# pulling the rope back into shape after a perturbed move (noise on the approach makes the grasp miss). As on the
+# cloth, the run is its offline phase and one short online chunk: at this budget the critic does not fit (its loss
+# grows, the advantage weights collapse onto a few rows) and a longer online phase moves the policy away from the
+# demos; the minutes go to the demos instead.
+CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=768,
+                                              demo_noise=0.2, demo_noise_holding=True, offline_updates=5_000,
+                                              eval_every=0),
                       "cloth_fold": _CPU_CLOTH_FOLD, "cloth_fold_diag": _CPU_CLOTH_DIAG,
                       "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG, "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
 
@@ -187,7 +197,7 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     fill: dict[str, Any] = {"budget": budget}
     if config.total_env_steps is None:
         fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
-    for name in ("demo_episodes", "demo_noise"):
+    for name in ("demo_episodes", "demo_noise", "demo_noise_holding"):
         if getattr(config, name) is None and name in b:
             fill[name] = b[name]
     # the offline phase and the reward scale come from the demos: only where the method has demos
@@ -234,6 +244,8 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         fill["demo_episodes"] = 8000
     if config.demo_noise is None:
         fill["demo_noise"] = 0.0
+    if config.demo_noise_holding is None:
+        fill["demo_noise_holding"] = False
     if config.offline_updates is None:
         fill["offline_updates"] = 0
     if config.reward_norm is None:

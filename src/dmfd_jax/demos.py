@@ -131,16 +131,19 @@ def from_transitions(demos: Transition, horizon: int, meta: dict) -> Dataset:
 # ------------------------------------------------------------------------------------------
 
 
-def noisy_action(key, action: jnp.ndarray, noise: jnp.ndarray, num_pickers: int) -> jnp.ndarray:
+def noisy_action(key, action: jnp.ndarray, noise: jnp.ndarray, num_pickers: int, where=None) -> jnp.ndarray:
     """The expert's action [E, 4 P] with N(0, noise^2) added to each picker's move [dx, dy, dz] (not to
-    the grasp flag), clipped to [-1, 1]; ``noise`` is [] or per env [E]."""
+    the grasp flag), clipped to [-1, 1]; ``noise`` is [] or per env [E]; ``where`` [E, P] bool (None: every
+    picker) limits it to those pickers."""
     e = action.shape[0]
     n = jax.random.normal(key, (e, num_pickers, 3)) * jnp.reshape(noise, (-1, 1, 1))
+    if where is not None:
+        n = jnp.where(where[..., None], n, 0.0)
     n = jnp.concatenate([n, jnp.zeros((e, num_pickers, 1))], -1).reshape(action.shape)
     return jnp.clip(action + n, -1.0, 1.0)
 
 
-def _rollout_fn(env: TaskEnv):
+def _rollout_fn(env: TaskEnv, noise_holding: bool = False):
     """jit(key, params, noise) -> one batch of E expert episodes, time-major (see :func:`generate`)."""
     expert = env.expert
     pickers = env.task.num_pickers
@@ -155,7 +158,8 @@ def _rollout_fn(env: TaskEnv):
             state, ts, es = carry
             before = (state.sim, ts.obs)
             es, action = expert.act(k, es, state, params)
-            action = noisy_action(jax.random.fold_in(k, 17), action, noise, pickers)
+            held = state.sim.held >= 0 if noise_holding else None
+            action = noisy_action(jax.random.fold_in(k, 17), action, noise, pickers, where=held)
             state, ts = env.step(k, state, action, params)
             rec = {"state": before[0], "obs": before[1], "action": action, "reward": ts.reward,
                    "terminated": ts.terminated, "truncated": ts.truncated,
@@ -168,7 +172,8 @@ def _rollout_fn(env: TaskEnv):
     return rollout
 
 
-def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None, noise: float = 0.0) -> Dataset:
+def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None, noise: float = 0.0,
+             noise_holding: bool = False) -> Dataset:
     """``episodes`` full-horizon expert episodes from bank resets, ``env.num_envs`` at a time.
 
     ``noise`` > 0 makes the demos cover the states around the expert's path (DART, Laskey et al. 2017):
@@ -182,7 +187,7 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not (np.isfinite(noise) and 0.0 <= noise <= 1.0):
         raise ValueError(f"noise must be in [0, 1] (a std of the normalised action), got {noise}")
-    rollout = _rollout_fn(env)
+    rollout = _rollout_fn(env, noise_holding)
     e = env.num_envs
     sigma = jnp.asarray(noise * np.arange(e) / max(e - 1, 1), jnp.float32)
     chunks: list[dict[str, np.ndarray]] = []
@@ -215,6 +220,7 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
             "obs_mode": env.obs_mode, "episodes": int(episodes), "horizon": env.horizon,
             "grid": [env.task.nx, env.task.ny], "num_pickers": env.task.num_pickers,
             "generated_s": round(time.perf_counter() - t0, 2), "noise": float(noise),
+            "noise_holding": bool(noise_holding),
             "normalized_performance": summary(p_hat)}
     return Dataset(arrays=arrays, meta=meta)
 

@@ -588,7 +588,8 @@ def get_demos(config: TrainConfig, env, params, key=None):
     if config.demos_path:
         data = demos_lib.load(config.demos_path, env=env)
     else:
-        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1), noise=config.demo_noise)
+        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1), noise=config.demo_noise,
+                                  noise_holding=config.demo_noise_holding)
     demos = transitions_from_dataset(data)
     check_demos(demos, env, config.demos_path or "generated demos")
     params = demos_lib.with_demos(params, data, env=env)

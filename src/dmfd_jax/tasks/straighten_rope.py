@@ -12,9 +12,10 @@ Reduced state (36): 10 keypoints [0, 4, 8, ..., 32, 40] (30) and both picker cen
 Performance: p = -| ||x_0 - x_40|| - L |; p_hat = 1 - |d_end - L| / L (absolute, not relative to
 s0; the rope's slack lets d_end exceed L, which lowers p_hat again).
 
-Expert (closed loop, improves on the reference's): each picker flies level to above its end
-particle, descends to grasp it from the sphere's surface, then both pull the ends apart along
-their joining line until ``d_end = L``, with a little lift so the rope does not drag over itself.
+Expert (closed loop, improves on the reference's; Markov in the reduced state, see
+``StraightenRope.expert``): each picker comes down over its end particle along a funnel, grasps it
+from the sphere's surface, then both pull the ends apart along their joining line until
+``d_end = L``, with a little lift so the rope does not drag over itself.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from .. import sim
 from ..sim import Model, SimState
@@ -52,11 +52,6 @@ def keypoint_indices(n: int) -> np.ndarray:
     """SoftGym's ``_get_key_point_idx``: 0, 8 multiples of (n - 2) // 8, and n - 1."""
     interval = (n - 2) // 8
     return np.asarray([0] + [i * interval for i in range(1, 9)] + [n - 1], np.int32)
-
-
-@struct.dataclass
-class RopeExpertState:
-    phase: jnp.ndarray  # [E, P] int32: 0 fly over the end, 1 descend, 2 grasp and pull
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +150,20 @@ class StraightenRope(Task):
 
     # -- expert -------------------------------------------------------------------------------
     def expert(self, env) -> Expert:
+        """Markov in the reduced state: the action is a function of the end particles' and the pickers'
+        positions alone (the held particle it reads is visible there too: a held end rides ``grasp_h``
+        below its picker), so behaviour cloning on its demos fits one function of the observation
+        instead of a phase machine's hidden switches, and it steers back from any state a policy's
+        errors lead to (a picker on the wrong particle lets go and comes back to its end).
+
+        * APPROACH: each picker flies to a point over its end whose height above the grasp point grows
+          with the horizontal distance (a funnel, ``funnel`` m per m, capped at the start height): the
+          move is continuous in the positions, and a picker comes down only once it is over its end,
+          so a grasp flag raised early still takes the end or a neighbour.
+        * GRASP: the flag is on where the picker is within ``grasp_tol`` of the grasp point on the
+          end's sphere surface, and while it holds its end (the same condition: the end moves with it).
+        * PULL: once both hold their ends, both move apart along the ends' joining line until
+          ``d_end = L``, with a little lift so the rope does not drag over itself; then hold still."""
         cfg = self.sim_config
         length = self.spec.object.length
         p = self.spec.pickers
@@ -162,33 +171,34 @@ class StraightenRope(Task):
         grasp_h = p.radius + self.spec.object.contact_radius + 0.002  # on the sphere's surface
         hover = p.start_height
         lift = 0.03  # carry height of the ends while pulling
+        funnel = 1.0  # approach height above the grasp point per metre of horizontal distance
+        grasp_tol = 4e-3  # picker-to-grasp-point distance at which the flag goes on
 
         def init(env_state, params):
-            return RopeExpertState(phase=jnp.zeros((env.num_envs, 2), jnp.int32))
+            return ()
 
-        def act(key, es: RopeExpertState, env_state, params):
+        def act(key, es, env_state, params):
             s = env_state.sim
             pk = s.picker_q                                     # [E, 2, 3]
             end = s.particle_q[:, ends]                         # [E, 2, 3]
-            over = end.at[..., 1].set(jnp.maximum(hover, end[..., 1] + grasp_h))
             touch = end.at[..., 1].add(grasp_h)
-            xz_err = jnp.linalg.norm((over - pk)[..., [0, 2]], axis=-1)
-            phase = es.phase
-            phase = jnp.where((phase == 0) & (xz_err < 2e-3), 1, phase)
-            phase = jnp.where((phase == 1) & (jnp.linalg.norm(touch - pk, axis=-1) < 2e-3), 2, phase)
-            held = s.held == ends[None]
+            xz_err = jnp.linalg.norm((touch - pk)[..., [0, 2]], axis=-1)
+            height = jnp.minimum(funnel * xz_err, jnp.maximum(hover - touch[..., 1], 0.0))
+            approach = touch.at[..., 1].add(height)
+            holding = s.held == ends[None]
+            grasp = holding | (jnp.linalg.norm(touch - pk, axis=-1) < grasp_tol)
             # PULL: both ends apart along their joining line until d_end = L
             d = end[:, 0] - end[:, 1]
             dist = jnp.linalg.norm(d[:, [0, 2]], axis=-1, keepdims=True)
             u = d.at[:, 1].set(0.0) / jnp.maximum(dist, 1e-6)
             gap = (length - self.end_distance(s))[:, None]
-            both = jnp.all(held, axis=-1, keepdims=True)
+            both = jnp.all(holding, axis=-1, keepdims=True)
             out = jnp.where(both, 0.5 * gap, 0.0)               # each end covers half the gap
             target_pull = pk + jnp.stack([u * out, -u * out], 1)
             target_pull = target_pull.at[..., 1].set(self.spec.object.contact_radius + grasp_h + lift)
-            target = jnp.where((phase == 0)[..., None], over, jnp.where((phase == 1)[..., None], touch, target_pull))
+            target = jnp.where(grasp[..., None], target_pull, approach)
             move = move_towards(target, pk, cfg)
-            pick = jnp.where(phase == 2, 1.0, -1.0)[..., None]
-            return es.replace(phase=phase), jnp.concatenate([move, pick], -1).reshape(env.num_envs, -1)
+            pick = jnp.where(grasp, 1.0, -1.0)[..., None]
+            return es, jnp.concatenate([move, pick], -1).reshape(env.num_envs, -1)
 
         return Expert(init=init, act=act)
