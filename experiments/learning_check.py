@@ -82,7 +82,6 @@ def main(argv=None) -> list[dict]:
     from dmfd_jax.provenance import commit
 
     stamp = commit()
-    records = json.loads(a.out.read_text()) if a.out.exists() else []
     done = []
     for env in a.envs:
         base = {} if a.no_baselines else baselines(env, eval_episodes(env))
@@ -91,6 +90,8 @@ def main(argv=None) -> list[dict]:
                    "date": time.strftime("%Y-%m-%d")}
             print(json.dumps(rec), flush=True)
             key = (rec["env"], rec["algo"], rec["budget"], rec["seeds"])
+            # read just before writing: another learning_check (or an edit) may have changed it since this began
+            records = json.loads(a.out.read_text()) if a.out.exists() else []
             records = [r for r in records if (r["env"], r["algo"], r["budget"], r["seeds"]) != key] + [rec]
             a.out.parent.mkdir(parents=True, exist_ok=True)
             a.out.write_text(json.dumps(records, indent=1) + "\n")
