@@ -16,9 +16,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The whole CPU-backend suite (what CI runs): one worker per core, each test file on one worker (files share
-# compiled programs and fixtures), the slowest tests listed at the end. TEST_JOBS=0 runs in this process.
-TEST_JOBS ?= auto
+# The whole CPU-backend suite (what CI runs), the slowest tests listed at the end. TEST_JOBS=auto (or N) spreads
+# the test files over the cores, each file on one worker (files share compiled programs and fixtures); the
+# default 0 runs in this process, as CI does until a parallel run of the whole suite has been timed on it.
+TEST_JOBS ?= 0
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest tests -n $(TEST_JOBS) --dist loadfile --durations=20
 
