@@ -351,17 +351,16 @@ def test_diagonal_expert_reaches_target(name, target, cache):
     assert p.mean() >= target - 0.02
 
 
-@pytest.mark.parametrize("press", [0.0, 0.012])
-def test_diagonal_expert_grasps_on_a_pressing_descent(press, cache, monkeypatch):
-    """With ``press`` the first flag-up action moves the picker down by the press (so an imitating policy a
-    few millimetres too high still grasps on the way down); without it the flag rises with no descent."""
-    import dataclasses
-
+@pytest.mark.parametrize("name", ["cloth_fold_diag_pinned", "cloth_fold_diag"])
+def test_diagonal_expert_grasps_on_a_pressing_descent_where_its_plan_presses(name, cache):
+    """The pinned plan presses: its first flag-up action moves the picker down by the press (so an imitating
+    policy a few millimetres too high still grasps on the way down); the unpinned plan does not (measured: it
+    learned worse with it), and its flag rises with no descent. Either way that step grasps."""
     from dmfd_jax.tasks import cloth_fold_diag
 
-    monkeypatch.setattr(cloth_fold_diag, "UNPINNED_PLAN", dataclasses.replace(cloth_fold_diag.UNPINNED_PLAN,
-                                                                               press=press))
-    e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, cache_dir=cache)
+    plan = cloth_fold_diag.PINNED_PLAN if name.endswith("pinned") else cloth_fold_diag.UNPINNED_PLAN
+    assert (plan.press > 0) == name.endswith("pinned")
+    e, params = dmfd_env.make(name, num_envs=1, cache_dir=cache)
     expert = e.expert
     state, _ = e.reset(jax.random.PRNGKey(0), params)
     es = expert.init(state, params)
@@ -379,7 +378,7 @@ def test_diagonal_expert_grasps_on_a_pressing_descent(press, cache, monkeypatch)
     state, _ = step(jax.random.PRNGKey(99), state, action)
     assert int(state.sim.held[0, 0]) >= 0, "the flag-up step did not grasp"
     dy = float(state.sim.picker_q[0, 0, 1]) - y0
-    if press:
-        assert a[0, 1] < 0 and dy == pytest.approx(a[0, 1] * reach, abs=1e-4) and dy < -0.5 * press
+    if plan.press:
+        assert a[0, 1] < 0 and dy == pytest.approx(a[0, 1] * reach, abs=1e-4) and dy < -0.5 * plan.press
     else:
         assert abs(dy) < 2e-3
