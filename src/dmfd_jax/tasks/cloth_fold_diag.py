@@ -120,10 +120,10 @@ class DiagonalPlan(FoldPlan):
 # The first expert grasped from outside the edge with half a millimetre of reach to spare; imitating
 # policies missed that grasp. The height still has only ~6 mm to spare (the sphere rests on the cloth at
 # 5.5 cm from the particles, the reach is 6.125 cm): a policy that drifted upward during the flight and raised
-# the flag as it began the lift missed (pinned task, one seed in three). ``press`` makes the grasp a descent
-# with the flag up, so a policy that imitates it grasps on the way down from a few millimetres too high. It is
-# the pinned plan's only: measured on the unpinned task too, one seed in three then never grasped
-# (experiments/results/learning_cpu.json holds the runs of the plans as they are here).
+# the flag as it began the lift missed. ``press`` makes the grasp a descent with the flag up, so a policy that
+# imitates it grasps on the way down from a few millimetres too high. It is the pinned plan's only: on the
+# unpinned task it learned worse with it (experiments/results/learning_cpu_press_unpinned.json; the runs of
+# the plans as they are here are in learning_cpu.json).
 UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), hover=0.161, tol=0.01,
                              grasp_tol=0.015)
 # the layer lands over the pin box: release higher
