@@ -120,8 +120,18 @@ def test_actor_update_every():
     batch = b.replace(obs=b.obs.replace(image=None), next_obs=b.next_obs.replace(image=None))
     upd = jax.jit(agent.update)
     s0 = agent.init(jax.random.PRNGKey(0), batch.obs)
-    s1, _ = upd(s0, batch, jax.random.PRNGKey(1))
-    s2, _ = upd(s1, batch, jax.random.PRNGKey(2))
+    s1, m1 = upd(s0, batch, jax.random.PRNGKey(1))
+    s2, m2 = upd(s1, batch, jax.random.PRNGKey(2))
+    # the skipped step reports NaN for the actor's metrics (same pytree), the critic's as always
+    assert jax.tree.structure(m1) == jax.tree.structure(m2)
+    assert np.isnan(float(m2["actor_loss"])) and np.isnan(float(m2["awac_loss"]))
+    assert np.isfinite(float(m2["critic_loss"])) and np.isfinite(float(m2["alpha"]))
+    # under a vmap over seeds the every-k cond runs as a select: the same states
+    two = jax.tree.map(lambda x: jnp.stack([x, x]), s1)
+    sv, _ = jax.jit(jax.vmap(agent.update, (0, None, None)))(two, batch, jax.random.PRNGKey(2))
+    for a, b in zip(jax.tree.leaves(s2), jax.tree.leaves(sv), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[1], rtol=1e-6, atol=1e-7)
+
     def same(a, b):
         return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
     assert not same(s0.actor_params, s1.actor_params) and same(s1.actor_params, s2.actor_params)

@@ -217,7 +217,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         states = demo_rows.obs.state if demo_rows is not None else ts.obs.state
         agent_state = agent.init(k_agent, jax.tree.map(lambda x: x[:1], ts.obs), states)
         if c.agent.bc_pretrain_steps > 0:  # SAC-BC: the actor starts from a BC fit of the demos
-            from .agents.baselines import bc_pretrain
+            from .agents.bc import bc_pretrain
 
             agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
         if c.offline_updates > 0:  # AWAC's offline phase: the agent's own loss on the demo rows alone
@@ -242,7 +242,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
             return agent.update(agent_state, batch, k_update)
 
         agent_state, m = jax.lax.scan(step, agent_state, jax.random.split(key, n))
-        return agent_state, jax.tree.map(jnp.mean, m)
+        return agent_state, jax.tree.map(jnp.nanmean, m)  # NaN: a metric of a step skipped (every-k updates)
 
     def _updates(agent_state, buf, key):
         return _update_steps(agent_state, buf, key, num_updates)
@@ -289,7 +289,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
 
     def train_chunk(runner: RunnerState, params):
         runner, (m, stats) = jax.lax.scan(lambda r, _: _iteration(r, params), runner, None, iterations)
-        metrics = jax.tree.map(jnp.mean, m)
+        metrics = jax.tree.map(jnp.nanmean, m)  # as in _update_steps
         n = jnp.sum(stats["episodes"])
         n_plain = jnp.maximum(jnp.sum(stats["plain_episodes"]), 1.0)
         metrics.update(episodes=n, train_return=jnp.sum(stats["episode_return_sum"]) / n_plain,

@@ -1,4 +1,5 @@
-"""The agent interface every algorithm returns (:class:`Agent`) and the state it trains (:class:`AgentState`)."""
+"""The agent interface every algorithm returns (:class:`Agent`), the state it trains (:class:`AgentState`),
+and the parts every agent builds the same way (its actor, its ``act``)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 from flax import struct
 
+from ..types import Observation
+from . import losses
 from .config import AgentConfig
 from .networks import Actor, TwinCritic
 
@@ -35,3 +38,22 @@ class Agent(NamedTuple):
     actor: Actor
     critic: TwinCritic
     config: AgentConfig
+
+
+def compute_dtype(c: AgentConfig):
+    return jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
+
+
+def make_actor(c: AgentConfig, action_dim: int, use_image: bool) -> Actor:
+    return Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
+                 c.log_std_min, c.log_std_max, compute_dtype(c), obs_norm=c.obs_norm)
+
+
+def make_act(actor: Actor):
+    """``act(actor_params, obs, key=None) -> [B, A]``: mean + sigma eps, or the mean when ``key`` is None."""
+
+    def act(actor_params, obs: Observation, key=None) -> jnp.ndarray:
+        mean, log_std = actor.apply(actor_params, obs)
+        return mean if key is None else losses.gaussian_sample(key, mean, log_std)
+
+    return act

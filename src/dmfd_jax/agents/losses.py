@@ -1,7 +1,7 @@
 """Pure loss functions of DMfD (paper Sec. III, reference code awac.py), rlax-style names.
 
 Shapes: B = batch, A = action dim, C = number of critics (2). Nothing here knows about networks:
-the agent (:mod:`.dmfd`) evaluates the networks and combines these terms by config weights, so
+the agent (:mod:`.actor_critic`) evaluates the networks and combines these terms by config weights, so
 DMfD, AWAC, SAC and SAC-LfD are configurations of the same parts.
 
 * critic:   y = r_t + gamma * discount_t * (min_c Q'_c(s', a') - alpha_backup * log pi(a'|s')),

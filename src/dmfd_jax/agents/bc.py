@@ -1,6 +1,6 @@
-"""Behaviour cloning (reference_setup.md §9, ``run_bc.py``) as an :class:`~.dmfd.Agent`, and the BC
+"""Behaviour cloning (reference_setup.md §9, ``run_bc.py``) as an :class:`~.core.Agent`, and the BC
 pre-training of SAC-BC. The losses themselves are in :mod:`.losses` (``bc_mse_loss``, ``bc_nll_loss``);
-SAC-DrQ and SAC-CURL are knobs of the shared actor-critic update in :mod:`.dmfd`.
+SAC-DrQ and SAC-CURL are extensions of the actor-critic update (:mod:`.actor_critic`, :mod:`.extensions`).
 
 BC reuses the project's actor (``hidden_dim`` from the preset: 512, as the reference's 512-512 MLP;
 the image actor keeps the project's encoder instead of the reference's 3-layer 4x4 CNN, so that
@@ -18,7 +18,7 @@ import optax
 from ..types import Observation, Transition
 from . import losses
 from .config import AgentConfig
-from .core import Agent, AgentState
+from .core import Agent, AgentState, make_act, make_actor
 from .networks import Actor, set_state_norm
 
 
@@ -44,9 +44,7 @@ def bc_tx(c: AgentConfig):
 def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:
     """BC with the :class:`Agent` interface; the critic fields of its state are [] placeholders."""
     c = config
-    dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
-    actor = Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
-                  c.log_std_min, c.log_std_max, dtype, obs_norm=c.obs_norm)
+    actor = make_actor(c, action_dim, use_image)
     tx = bc_tx(c)
     loss_fn = bc_loss_fn(c, actor)
     zero = jnp.zeros((), jnp.float32)
@@ -57,10 +55,6 @@ def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agen
                           actor_opt_state=tx.init(params), critic_opt_state=zero, log_alpha=zero,
                           alpha_opt_state=zero, steps=jnp.zeros((), jnp.int32), aux=zero)
 
-    def act(actor_params, obs: Observation, key=None) -> jnp.ndarray:
-        mean, log_std = actor.apply(actor_params, obs)
-        return mean if key is None else losses.gaussian_sample(key, mean, log_std)
-
     def update(state: AgentState, batch: Transition, key) -> tuple[AgentState, dict]:
         del key
         (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(state.actor_params, batch)
@@ -68,7 +62,7 @@ def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agen
         params = optax.apply_updates(state.actor_params, upd)
         return state.replace(actor_params=params, actor_opt_state=opt_state, steps=state.steps + 1), m
 
-    return Agent(init=init, act=act, update=update, actor=actor, critic=None, config=config)
+    return Agent(init=init, act=make_act(actor), update=update, actor=actor, critic=None, config=config)
 
 
 def bc_pretrain(agent: Agent, state: AgentState, demos: Transition, key) -> tuple[AgentState, dict]:
