@@ -93,6 +93,20 @@ def test_nan_and_out_of_range_actions_are_sanitised():
     np.testing.assert_array_equal(np.asarray(a.particle_q), np.asarray(b.particle_q))
 
 
+def test_control_and_bare_action_are_the_same_step():
+    """``Control`` is the solver's input; a bare [E, P, 4] array is its picker action, stepped identically
+    (also through ``rollout``'s scan over a leading time axis)."""
+    model, state = _varied_batch(num_envs=2)
+    acts = _actions(2, 2)
+    a = sim.step_jit(model, state, sim.Control(picker_action=acts[0]), CFG)
+    b = sim.step_jit(model, state, acts[0], CFG)
+    np.testing.assert_array_equal(np.asarray(a.particle_q), np.asarray(b.particle_q))
+    fa, ta = sim.rollout(model, state, sim.Control(picker_action=acts), CFG)
+    fb, tb = sim.rollout(model, state, acts, CFG)
+    np.testing.assert_array_equal(np.asarray(ta), np.asarray(tb))
+    assert sim.Control(picker_action=acts[0]).num_pickers == 1 and set(sim.BACKEND_STEPS) == set(sim.BACKENDS)
+
+
 def test_bad_shapes_and_dtypes_name_the_argument():
     model, state = _varied_batch(num_envs=2)
     with pytest.raises(ValueError, match="action"):

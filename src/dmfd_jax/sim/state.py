@@ -1,4 +1,4 @@
-"""Dynamic simulator state and the solver configuration.
+"""Dynamic simulator state, its control input and the solver configuration.
 
 The state is a frozen pytree with an explicit leading env axis on every field. Mass is not
 mutated on grasp: a held particle is kinematic because ``held`` names it, so releasing it
@@ -37,6 +37,29 @@ class SimState:
     @property
     def num_pickers(self) -> int:
         return int(self.picker_q.shape[1])
+
+
+@struct.dataclass
+class Control:
+    """What drives one env step (beside the static :class:`~.model.Model` and the dynamic :class:`SimState`).
+
+    picker_action:  [E, P, 4] float32 (dx, dy, dz, pick) per picker, in [-1, 1]: the picker moves by
+                    (dx, dy, dz) * ``SimConfig.picker_speed`` (m) per simulator step (clamped to the
+                    model's picker box); pick > 0 grasps the nearest free particle in reach (or keeps
+                    the one held), pick <= 0 releases. The solver sanitises it (NaN -> 0, +-inf -> +-1,
+                    clipped), so bad values never reach the state.
+    """
+
+    picker_action: jnp.ndarray
+
+    @property
+    def num_pickers(self) -> int:
+        return int(self.picker_action.shape[-2])
+
+
+def as_control(control) -> Control:
+    """A :class:`Control` as given, or one made from a bare picker-action array [E, P, 4]."""
+    return control if isinstance(control, Control) else Control(picker_action=control)
 
 
 def make_state(particle_q, picker_q, inv_mass=1.0, particle_qd=None) -> SimState:

@@ -444,7 +444,7 @@ class TaskEnv:
         if tuple(jnp.shape(action)) != (e, 4 * p):
             raise ValueError(f"action must have shape (E={e}, {4 * p}), got {tuple(jnp.shape(action))}")
         a = jnp.reshape(action, (e, p, 4))
-        s = sim.step(state.model, state.sim, a, self.task.sim_config, self.backend)
+        s = sim.step(state.model, state.sim, sim.Control(picker_action=a), self.task.sim_config, self.backend)
         t = state.t + 1
         perf = self.task.performance(s, state.q0)
         obs = self.observe(s, state.model)

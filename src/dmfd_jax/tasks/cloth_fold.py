@@ -270,7 +270,7 @@ class ClothFold(Task):
         gen = self.model(sx, sz, -far, far)
         state = sim.make_state(q, idle)
         settle = dataclasses.replace(self.sim_config, steps_per_action=o.settle_steps)
-        state = sim.step_jit(gen, state, jnp.zeros((e, self.num_pickers, 4)), settle, backend)
+        state = sim.step_jit(gen, state, sim.Control(jnp.zeros((e, self.num_pickers, 4))), settle, backend)
         q = np.asarray(state.particle_q).copy()
         q[..., [0, 2]] -= q[..., [0, 2]].mean(axis=1, keepdims=True)
         edge = grid_corners(self.nx, self.ny)[:2]

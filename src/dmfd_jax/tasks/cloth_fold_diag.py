@@ -188,7 +188,7 @@ class ClothFoldDiagonal(Task):
             # margin = contact radius: FleX traps what lies within the box's collision distance
             state = sim.pin_inside_box(state, o.pin_center, o.pin_half, margin=o.contact_radius)
         settle = dataclasses.replace(self.sim_config, steps_per_action=o.settle_steps)
-        state = sim.step_jit(self.model(1, -far, far), state, jnp.zeros((1, 1, 4)), settle, backend)
+        state = sim.step_jit(self.model(1, -far, far), state, sim.Control(jnp.zeros((1, 1, 4))), settle, backend)
         qn = np.asarray(state.particle_q)
         center = qn[:, grid_corners(self.nx, self.ny)[:2]].mean(axis=1)
         pickers, low, high = self.picker_layout(center)
