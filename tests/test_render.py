@@ -181,6 +181,14 @@ def test_batch_independence():
     assert not np.array_equal(batch[0], batch[1])
 
 
+def test_cpu_frames_split_over_threads_equal_one_thread(monkeypatch):
+    scene = cloth_scene(3)
+    monkeypatch.setenv("DMFD_WARP_CPU_THREADS", "1")
+    one = np.asarray(render(scene, cloth_fold_camera(), 24, 24, 2))
+    monkeypatch.setenv("DMFD_WARP_CPU_THREADS", "2")
+    np.testing.assert_array_equal(one, np.asarray(render(scene, cloth_fold_camera(), 24, 24, 2)))
+
+
 def test_per_env_cameras():
     scene = cloth_scene(2)
     cams = make_camera(np.stack([[0.0, 0.85, 0.0], [0.0, 0.82, 0.82]]),

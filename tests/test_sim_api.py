@@ -54,6 +54,26 @@ def test_identical_inputs_give_identical_results():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.parametrize("threads", ["2", "3"])
+def test_cpu_steps_split_over_threads_equal_one_thread(monkeypatch, threads):
+    """The CPU step runs env slices on parallel threads (uneven slices with 3): bitwise one thread's result."""
+    model, state = _varied_batch()
+    acts = _actions(3, 8)
+    monkeypatch.setenv("DMFD_WARP_CPU_THREADS", "1")
+    one, _ = sim.rollout(model, state, acts, CFG)
+    monkeypatch.setenv("DMFD_WARP_CPU_THREADS", threads)
+    split, _ = sim.rollout(model, state, acts, CFG)
+    for x, y in zip(jax.tree.leaves(one), jax.tree.leaves(split), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_cpu_thread_count_is_checked(monkeypatch):
+    model, state = _varied_batch(num_envs=2)
+    monkeypatch.setenv("DMFD_WARP_CPU_THREADS", "zero")
+    with pytest.raises(Exception, match="DMFD_WARP_CPU_THREADS"):
+        jax.block_until_ready(sim.rollout(model, state, _actions(1, 2), CFG))
+
+
 def test_no_retrace_across_steps():
     model, state = _varied_batch(num_envs=2)
 

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import warp as wp
 
 # Before anything touches Warp: its banner and per-module load lines would interleave with
@@ -67,3 +69,42 @@ def callable_(func: Callable, num_outputs: int, graph_mode: str | None = None):
     # array shapes, so folding [seed, env, ...] into [seed*env, ...] is exactly right; a
     # kernel without that axis would silently read environment 0's data (tests guard this).
     return wp.jax_callable(func, num_outputs=num_outputs, graph_mode=mode, vmap_method="broadcast_all")
+
+
+def cpu_threads() -> int:
+    """Threads a CPU step splits its env batch over: ``DMFD_WARP_CPU_THREADS``, else the cores this process
+    may run on."""
+    env = os.environ.get("DMFD_WARP_CPU_THREADS")
+    if env:
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"DMFD_WARP_CPU_THREADS={env!r}; expected an integer >= 1")
+        return int(env)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+@functools.cache
+def _pool(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(threads, thread_name_prefix="dmfd-warp-cpu")
+
+
+def over_env_slices(body: Callable, arrays: Sequence[wp.array]) -> None:
+    """Run ``body(*arrays)`` (Warp launches over arrays whose leading axis is the env) on the CPU as
+    contiguous env slices in parallel threads; on a GPU, or with one thread, as one call.
+
+    Why: Warp runs a CPU kernel on a single thread, and the environments never read each other's rows,
+    so slices of the batch are independent programs. ctypes releases the GIL while a compiled kernel
+    runs, so the slices use separate cores; each env's arithmetic is unchanged, so the result is
+    bitwise the same as one call. The first call of a ``body`` runs unsplit: it loads (and may compile)
+    the kernel modules, which Warp does not guard against concurrent first use.
+    """
+    envs = arrays[0].shape[0]
+    threads = min(cpu_threads(), envs) if arrays[0].device.is_cpu else 1
+    if threads <= 1 or not getattr(body, "_dmfd_loaded", False):
+        body(*arrays)
+        body._dmfd_loaded = True
+        return
+    bounds = np.linspace(0, envs, threads + 1).astype(int)
+    futures = [_pool(threads).submit(body, *(a[int(lo):int(hi)] for a in arrays))
+               for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+    for f in futures:
+        f.result()  # re-raises a slice's exception here

@@ -47,6 +47,11 @@ def _render_callable(nx: int, ny: int, rope_radius: float, picker_radius: float,
         cam: _A2V, tan_half: _A1F,
         depth: _A3F, prim: _A3I, image: _A4U8,
     ):
+        # every argument has the env axis first: CPU frames split the batch over threads
+        warp_bridge.over_env_slices(render_envs, (q, picker_q, box_center, box_half, box_color, cam, tan_half,
+                                                  depth, prim, image))
+
+    def render_envs(q, picker_q, box_center, box_half, box_color, cam, tan_half, depth, prim, image):
         num_envs = q.shape[0]
         if not brute:
             # RASTERISE: nearest distance, then nearest primitive, per sample

@@ -46,6 +46,19 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         g_origin: _A1V, g_cell: _A1F, g_dims: _A2I, g_count: _A2I, g_start: _A2I,
         g_pcell: _A2I, g_slot: _A2I, g_order: _A2I,
     ):
+        # every argument has the env axis first: CPU steps split the batch over threads
+        warp_bridge.over_env_slices(step_envs, (
+            rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
+            picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
+            q, qd, picker_q, held, x0, xa, cand, cand_d,
+            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order))
+
+    def step_envs(
+        rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
+        picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
+        q, qd, picker_q, held, x0, xa, cand, cand_d,
+        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order,
+    ):
         num_envs, n = q_in.shape[0], q_in.shape[1]
         dims = (num_envs, n)
         wp.copy(q, q_in)
