@@ -157,9 +157,10 @@ _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10)
 # pulling the rope back into shape after a perturbed move (noise on the approach makes the grasp miss). As on the
 # cloth, the run is its offline phase and one short online chunk: at this budget the critic does not fit (its loss
 # grows, the advantage weights collapse onto a few rows) and a longer online phase moves the policy away from the
-# demos; the minutes go to the demos instead.
+# demos; the minutes go to the demos and to offline updates instead (the score rose with both; doubling the demos
+# without more updates lowered it: experiments/results/learning_cpu_rope_budget.json).
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=768,
-                                              demo_noise=0.2, demo_noise_holding=True, offline_updates=5_000,
+                                              demo_noise=0.2, demo_noise_holding=True, offline_updates=20_000,
                                               eval_every=0),
                       "cloth_fold": _CPU_CLOTH_FOLD, "cloth_fold_diag": _CPU_CLOTH_DIAG,
                       "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG, "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
