@@ -6,10 +6,19 @@ the (-x, +z) corner, lifts it, carries it over the (+x, -z) corner, lowers, rele
 cloth settles. The measure is the issue's: the mean distance between the four grid corners'
 final positions at a resolution and at the reference resolution (target <= 1 cm).
 
-    python experiments/resolution_study.py                    # default sweep
-    python experiments/resolution_study.py --resolutions 30 40 --iterations 10 20
+``--solvers pbd xpbd`` runs each solver against its own reference grid and, for XPBD, also
+against the PBD reference (the reference FleX solver at 120 x 120, 30 passes). ``--hang`` adds
+the hanging-cloth sag at every resolution (and the reference): the same cloth hung by its two
+top corners, the drop of its top edge's midpoint below them after ``--hang-steps`` env steps
+(target: within 5 % across resolutions). XPBD runs at ``sim.defaults``' substeps and
+iterations whatever ``--iterations`` says.
 
-Writes JSON records to experiments/results/resolution_study_<device>.json.
+    python experiments/resolution_study.py                    # default sweep (PBD)
+    python experiments/resolution_study.py --resolutions 30 40 --iterations 10 20
+    python experiments/resolution_study.py --solvers pbd xpbd --resolutions 40 --iterations 10 --hang
+
+Writes JSON records, each stamped with the commit and the command, to
+experiments/results/resolution_study_<device>.json.
 """
 
 from __future__ import annotations
@@ -24,8 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmfd_jax import sim
+from dmfd_jax import provenance, sim
 from dmfd_jax.sim import scripted
+from dmfd_jax.sim.defaults import cloth_config
 
 SIDE = 0.74375  # 120 particles at 0.00625 m
 TABLE = ((0.0, 0.0, 0.0), (0.8, 0.1, 0.8))
@@ -55,13 +65,36 @@ def fold_plan(q: np.ndarray, n: int, cfg: sim.SimConfig) -> tuple[np.ndarray, np
     return start[None], acts[:, None]
 
 
-def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None) -> tuple[np.ndarray, float]:
+def solver_config(solver: str, iterations: int, substeps: int = 4) -> sim.SimConfig:
+    """PBD at the given passes and substeps; XPBD at sim.defaults' choice (the same at every grid)."""
+    if solver == "xpbd":
+        return cloth_config(0, solver="xpbd")
+    return dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps)
+
+
+def run_hang(n: int, cfg: sim.SimConfig, steps: int) -> tuple[float, float, float]:
+    """The cloth hung by its two top corners, vertical and unstretched at the start: the drop (m)
+    of the top edge's midpoint below the corners and of the bottom edge's midpoint below its start,
+    after ``steps`` env steps, and the wall time."""
+    model, state = scripted.hanging_cloth(n, SIDE)
+    t0 = time.perf_counter()
+    final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
+    qf = np.asarray(jax.block_until_ready(final.particle_q))[0].reshape(n, n, 3)
+    q0 = np.asarray(state.particle_q)[0].reshape(n, n, 3)
+    mid = scripted.middle(n)
+    top = float(q0[0, mid, 1].mean() - qf[0, mid, 1].mean())
+    bottom = float(q0[-1, mid, 1].mean() - qf[-1, mid, 1].mean())
+    return top, bottom, time.perf_counter() - t0
+
+
+def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None,
+             solver: str = "pbd") -> tuple[np.ndarray, float]:
     """Final positions of the four grid corners [4, 3] and the wall time. ``self_radius``
     None: the grid spacing (the default of :func:`sim.cloth_model`)."""
     s = sim.spacing_for(SIDE, n)
     model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
                             picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0))
-    cfg = dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps)
+    cfg = solver_config(solver, iterations, substeps)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
     picker, acts = fold_plan(q[0], n, cfg)
     state = sim.make_state(q, picker[None])
@@ -80,27 +113,52 @@ def main(argv=None) -> int:
     ap.add_argument("--reference-iterations", type=int, default=30)
     ap.add_argument("--self-radius", type=float, default=None,
                     help="self-collision distance (m) at every resolution; default: each grid's spacing")
+    ap.add_argument("--solvers", nargs="+", default=["pbd"], choices=sim.SOLVERS)
+    ap.add_argument("--hang", action="store_true", help="add the hanging-cloth sag at every resolution")
+    ap.add_argument("--hang-steps", type=int, default=25, help="env steps of the hanging cloth (0.08 s each)")
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
-    dev = jax.devices()[0]
-    device = "cpu" if dev.platform == "cpu" else dev.device_kind.replace(" ", "_")
-
-    ref, t_ref = run_fold(args.reference, args.reference_iterations, self_radius=args.self_radius)
-    print(f"reference {args.reference}x{args.reference}, {args.reference_iterations} passes: {t_ref:.1f} s")
-    print("reference corners (m):\n" + np.array2string(ref, precision=4))
+    device = provenance.device_name()
+    stamp = {"device": device, "commit": provenance.commit(), "command": provenance.command(argv)}
     records = []
-    print(f"{'res':>4s} {'passes':>6s} {'mean corner err (cm)':>21s} {'max (cm)':>9s} {'time (s)':>9s}")
-    for n in args.resolutions:
-        for it in args.iterations:
-            corners, t = run_fold(n, it, self_radius=args.self_radius)
-            err = np.linalg.norm(corners - ref, axis=-1)
-            rec = {"device": device, "resolution": n, "iterations": it,
-                   "reference_resolution": args.reference, "reference_iterations": args.reference_iterations,
-                   "self_radius": args.self_radius,
-                   "mean_corner_error_m": float(err.mean()), "max_corner_error_m": float(err.max()),
-                   "corners": corners.tolist(), "reference_corners": ref.tolist(), "seconds": round(t, 2)}
-            records.append(rec)
-            print(f"{n:4d} {it:6d} {100 * err.mean():21.2f} {100 * err.max():9.2f} {t:9.1f}", flush=True)
+    refs = {}
+    for solver in args.solvers:
+        ref_it = args.reference_iterations
+        ref, t_ref = run_fold(args.reference, ref_it, self_radius=args.self_radius, solver=solver)
+        refs[solver] = ref
+        print(f"{solver} reference {args.reference}x{args.reference}: {t_ref:.1f} s")
+        print("reference corners (m):\n" + np.array2string(ref, precision=4))
+        records.append({**stamp, "measure": "fold", "solver": solver, "resolution": args.reference,
+                        "iterations": ref_it if solver == "pbd" else solver_config(solver, 0).iterations,
+                        "reference": True, "corners": ref.tolist(), "seconds": round(t_ref, 2)})
+        print(f"{'solver':>6s} {'res':>4s} {'passes':>6s} {'vs':>5s} {'mean corner err (cm)':>21s} {'max (cm)':>9s}")
+        for n in args.resolutions:
+            for it in (args.iterations if solver == "pbd" else [solver_config(solver, 0).iterations]):
+                corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver)
+                against = [solver] + (["pbd"] if solver != "pbd" and "pbd" in refs else [])
+                for vs in against:
+                    err = np.linalg.norm(corners - refs[vs], axis=-1)
+                    records.append({**stamp, "measure": "fold", "solver": solver, "resolution": n, "iterations": it,
+                                    "substeps": solver_config(solver, it).substeps,
+                                    "reference_solver": vs, "reference_resolution": args.reference,
+                                    "reference_iterations": args.reference_iterations if vs == "pbd" else
+                                    solver_config(vs, 0).iterations,
+                                    "self_radius": args.self_radius,
+                                    "mean_corner_error_m": float(err.mean()), "max_corner_error_m": float(err.max()),
+                                    "corners": corners.tolist(), "reference_corners": refs[vs].tolist(),
+                                    "seconds": round(t, 2)})
+                    print(f"{solver:>6s} {n:4d} {it:6d} {vs:>5s} {100 * err.mean():21.2f} {100 * err.max():9.2f}",
+                          flush=True)
+        if args.hang:
+            for n in sorted(set(args.resolutions) | {args.reference}):
+                its = [args.reference_iterations if n >= args.reference else args.iterations[0]]
+                cfg = solver_config(solver, its[0])
+                top, bottom, t = run_hang(n, cfg, args.hang_steps)
+                records.append({**stamp, "measure": "hang", "solver": solver, "resolution": n,
+                                "iterations": cfg.iterations, "substeps": cfg.substeps, "env_steps": args.hang_steps,
+                                "top_sag_m": top, "bottom_drop_m": bottom, "seconds": round(t, 2)})
+                print(f"hang {solver} {n}x{n} ({cfg.substeps} substeps x {cfg.iterations} passes): top edge sags "
+                      f"{100 * top:.2f} cm, bottom edge drops {100 * bottom:.2f} cm ({t:.0f} s)", flush=True)
     out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"resolution_study_{device}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(records, indent=1) + "\n")

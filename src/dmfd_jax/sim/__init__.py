@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from . import jax_ops
 from .model import STENCIL, Model, cloth_model, flat_grid_positions, reference_count, rope_model, spacing_for
-from .state import CLOTH_CONFIG, ROPE_CONFIG, SimConfig, SimState, make_state, pin_inside_box
+from .state import CLOTH_CONFIG, ROPE_CONFIG, SOLVERS, SimConfig, SimState, make_state, pin_inside_box
 
 BACKENDS = ("warp", "jax")
 
@@ -96,7 +96,7 @@ def rollout(model: Model, state: SimState, actions, cfg: SimConfig = CLOTH_CONFI
 
 
 __all__ = [
-    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "Model", "SimConfig", "SimState", "cloth_model",
+    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "SOLVERS", "Model", "SimConfig", "SimState", "cloth_model",
     "flat_grid_positions", "make_state", "pin_inside_box", "reference_count", "rope_model", "sanitize_action",
     "rollout", "spacing_for", "step", "step_jit", "validate",
 ]

@@ -18,10 +18,20 @@ DEFAULT_CLOTH_RESOLUTION = 40
 # Jacobi passes per substep. The reference runs 30 at 120 x 120; information crosses a
 # coarser grid in fewer passes, so fewer passes reach the same shape there.
 DEFAULT_CLOTH_ITERATIONS = 10
+# XPBD ("small steps"): many substeps of few Jacobi passes, the same at every resolution, since
+# its material does not depend on the grid. More substeps rather than more passes: a substep
+# advances the dynamics as well as the solve, and a shorter one leaves less constraint error for
+# the passes to remove.
+XPBD_SUBSTEPS = 20
+XPBD_ITERATIONS = 2
 
 
-def cloth_config(resolution: int, iterations: int | None = None, **overrides) -> SimConfig:
-    """Solver settings for a cloth of ``resolution`` particles per side."""
+def cloth_config(resolution: int, iterations: int | None = None, solver: str = "pbd", **overrides) -> SimConfig:
+    """Solver settings for a cloth of ``resolution`` particles per side. ``solver`` "xpbd": XPBD's
+    substeps and passes (``iterations`` still overrides the passes), whatever the resolution."""
+    if solver == "xpbd":
+        return dataclasses.replace(CLOTH_CONFIG, solver="xpbd", substeps=XPBD_SUBSTEPS,
+                                   iterations=iterations or XPBD_ITERATIONS, **overrides)
     if iterations is None:
         iterations = CLOTH_CONFIG.iterations if resolution >= REFERENCE_CLOTH_RESOLUTION else DEFAULT_CLOTH_ITERATIONS
     return dataclasses.replace(CLOTH_CONFIG, iterations=iterations, **overrides)

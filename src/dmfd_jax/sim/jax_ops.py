@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .model import SELF_COLLISION_FILTER, STENCIL, Model
-from .state import SimConfig, SimState
+from .model import BEND_DIRECTIONS, NUM_XPBD_SLOTS, NUM_XPBD_STENCIL, SELF_COLLISION_FILTER, STENCIL, Model
+from .state import SimConfig, SimState, xpbd_coefficients
 
 _EPS = 1e-9
 # Distance to a surface (m) within which a particle counts as touching it for friction.
@@ -167,6 +167,36 @@ def predict(q, qd, w, cfg: SimConfig):
     return q, q + v * cfg.substep_dt
 
 
+def self_collision(model: Model, x, x0, w, cand, cfg: SimConfig, acc, cnt):
+    """Mirror of ``self_collision``: the self-collision corrections [E, N, 3] and their count [E, N]
+    added to ``acc``, ``cnt`` in the candidate list's order."""
+    rs = model.self_radius[:, None]
+    for kk in range(cand.shape[2]):
+        j = cand[:, :, kk]
+        jc = jnp.maximum(j, 0)
+        xj = jnp.take_along_axis(x, jc[..., None], axis=1)
+        wj = jnp.take_along_axis(w, jc, axis=1)
+        d = x - xj
+        length = _norm(d)
+        wsum = w + wj
+        ok = (j >= 0) & (length < rs) & (length > _EPS) & (wsum > 0.0)
+        wr = w / jnp.where(ok, wsum, 1.0)
+        s = wr * ((rs - length) / jnp.where(ok, length, 1.0))
+        corr = d * s[..., None]
+        # particle friction, as the kernel
+        n = d / jnp.where(ok, length, 1.0)[..., None]
+        x0j = jnp.take_along_axis(x0, jc[..., None], axis=1)
+        rel = (x - x0) - (xj - x0j)
+        rel_t = rel - n * jnp.sum(rel * n, axis=-1, keepdims=True)
+        lt = _norm(rel_t)
+        lim = cfg.self_friction * (rs - length)
+        frac = jnp.where(lt > lim, lim / jnp.where(lt > 0.0, lt, 1.0), 1.0)
+        corr = jnp.where((lt > _EPS)[..., None], corr - rel_t * (wr * frac)[..., None], corr)
+        acc = acc + jnp.where(ok[..., None], corr, 0.0)
+        cnt = cnt + ok.astype(x.dtype)
+    return acc, cnt
+
+
 def solve(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
     """Mirror of ``solve_kernel``: one Jacobi pass of all stencil and self-collision
     constraints with FleX's local (averaged) relaxation, then contact projection."""
@@ -191,33 +221,95 @@ def solve(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
     acc = acc.reshape(e, n, 3)
     cnt = cnt.reshape(e, n)
     if cand is not None:
-        rs = model.self_radius[:, None]
-        for kk in range(cand.shape[2]):
-            j = cand[:, :, kk]
-            jc = jnp.maximum(j, 0)
-            xj = jnp.take_along_axis(x, jc[..., None], axis=1)
-            wj = jnp.take_along_axis(w, jc, axis=1)
-            d = x - xj
-            length = _norm(d)
-            wsum = w + wj
-            ok = (j >= 0) & (length < rs) & (length > _EPS) & (wsum > 0.0)
-            wr = w / jnp.where(ok, wsum, 1.0)
-            s = wr * ((rs - length) / jnp.where(ok, length, 1.0))
-            corr = d * s[..., None]
-            # particle friction, as solve_kernel
-            n = d / jnp.where(ok, length, 1.0)[..., None]
-            x0j = jnp.take_along_axis(x0, jc[..., None], axis=1)
-            rel = (x - x0) - (xj - x0j)
-            rel_t = rel - n * jnp.sum(rel * n, axis=-1, keepdims=True)
-            lt = _norm(rel_t)
-            lim = cfg.self_friction * (rs - length)
-            frac = jnp.where(lt > lim, lim / jnp.where(lt > 0.0, lt, 1.0), 1.0)
-            corr = jnp.where((lt > _EPS)[..., None], corr - rel_t * (wr * frac)[..., None], corr)
-            acc = acc + jnp.where(ok[..., None], corr, 0.0)
-            cnt = cnt + ok.astype(x.dtype)
+        acc, cnt = self_collision(model, x, x0, w, cand, cfg, acc, cnt)
     p = x + jnp.where((cnt > 0.0)[..., None], acc * (cfg.relaxation / jnp.maximum(cnt, 1.0))[..., None], 0.0)
     p = project_contacts(model, p, x0, picker_q)
     return jnp.where((w > 0.0)[..., None], p, x)
+
+
+def _in_grid(r, c, ny, nx):
+    return (r >= 0) & (r < ny) & (c >= 0) & (c < nx)
+
+
+def xpbd_valence(model: Model):
+    """Mirror of ``xpbd_valence``: [E, ny, nx] number of XPBD constraints on each particle, in the
+    kernel's order (stretch and shear entries, then per direction the bends centred on the
+    particle, on its +1 and on its -1 neighbour)."""
+    ny, nx = model.ny, model.nx
+    r = jnp.arange(ny)[:, None]
+    c = jnp.arange(nx)[None, :]
+    n = jnp.zeros((model.num_envs, ny, nx), jnp.float32)
+    for k in range(NUM_XPBD_STENCIL):
+        dr, dc, _ = STENCIL[k]
+        on = (model.stiffness[:, k] > 0.0)[:, None, None]
+        n = n + (_in_grid(r + dr, c + dc, ny, nx)[None] & on).astype(jnp.float32)
+    for dr, dc, kb in BEND_DIRECTIONS:
+        on = (model.stiffness[:, kb] > 0.0)[:, None, None]
+        for o in (0, 1, -1):
+            rc, cc = r + o * dr, c + o * dc
+            valid = _in_grid(rc - dr, cc - dc, ny, nx) & _in_grid(rc + dr, cc + dc, ny, nx)
+            n = n + (valid[None] & on).astype(jnp.float32)
+    return n
+
+
+def solve_xpbd(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
+    """Mirror of ``solve_xpbd_kernel``: one Jacobi pass of the XPBD stencil constraints (mass
+    split over each particle's constraint count), then self-collision averaged as in :func:`solve`,
+    then contact projection. ``lam`` [E, N, NUM_XPBD_SLOTS] is each particle's copy of the
+    multipliers of its constraints; returns the new positions and multipliers."""
+    e, n, _ = x.shape
+    ny, nx = model.ny, model.nx
+    a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
+    xg = x.reshape(e, ny, nx, 3)
+    wg = w.reshape(e, ny, nx)
+    nw = xpbd_valence(model) * wg
+    lam = lam.reshape(e, ny, nx, NUM_XPBD_SLOTS)
+    acc = jnp.zeros_like(xg)
+    new_lam = []
+    for k in range(NUM_XPBD_STENCIL):
+        dr, dc, kind = STENCIL[k]
+        xj, valid = _shift(xg, dr, dc, ny, nx)
+        nwj, _ = _shift(nw, dr, dc, ny, nx)
+        d = xg - xj
+        length = _norm(d)
+        rest = model.rest[:, k][:, None, None]
+        alpha = (a_stretch if kind == 0 else a_shear) * rest * rest
+        den = nw + nwj + alpha
+        ok = valid[None] & (model.stiffness[:, k] > 0.0)[:, None, None] & (length > _EPS) & (den > 0.0)
+        dl = cfg.relaxation * (-(length - rest) - alpha * lam[..., k]) / jnp.where(ok, den, 1.0)
+        dl = jnp.where(ok, dl, 0.0)
+        acc = acc + d * (wg * dl / jnp.where(ok, length, 1.0))[..., None]
+        new_lam.append(lam[..., k] + dl)
+    slot = NUM_XPBD_STENCIL
+    for dr, dc, kb in BEND_DIRECTIONS:
+        spacing = model.rest[:, 0 if dc else 2][:, None, None]
+        alpha = a_bend * (spacing * spacing) * (spacing * spacing)
+        on = (model.stiffness[:, kb] > 0.0)[:, None, None]
+        for o in (0, 1, -1):
+            xm, vm = _shift(xg, o * dr - dr, o * dc - dc, ny, nx)
+            xc, _ = _shift(xg, o * dr, o * dc, ny, nx)
+            xp, vp = _shift(xg, o * dr + dr, o * dc + dc, ny, nx)
+            nwm, _ = _shift(nw, o * dr - dr, o * dc - dc, ny, nx)
+            nwc, _ = _shift(nw, o * dr, o * dc, ny, nx)
+            nwp, _ = _shift(nw, o * dr + dr, o * dc + dc, ny, nx)
+            v = xm - 2.0 * xc + xp
+            length = _norm(v)
+            den = nwm + 4.0 * nwc + nwp + alpha
+            ok = (vm & vp)[None] & on & (length > _EPS) & (den > 0.0)
+            dl = cfg.relaxation * (-length - alpha * lam[..., slot]) / jnp.where(ok, den, 1.0)
+            dl = jnp.where(ok, dl, 0.0)
+            coef = -2.0 if o == 0 else 1.0
+            acc = acc + v * (coef * wg * dl / jnp.where(ok, length, 1.0))[..., None]
+            new_lam.append(lam[..., slot] + dl)
+            slot += 1
+    p = x + acc.reshape(e, n, 3)
+    if cand is not None:
+        acc_s, cnt_s = self_collision(model, x, x0, w, cand, cfg, jnp.zeros_like(x), jnp.zeros_like(w))
+        p = p + jnp.where((cnt_s > 0.0)[..., None],
+                          acc_s * (cfg.relaxation / jnp.maximum(cnt_s, 1.0))[..., None], 0.0)
+    p = project_contacts(model, p, x0, picker_q)
+    lam = jnp.stack(new_lam, -1).reshape(e, n, NUM_XPBD_SLOTS)
+    return jnp.where((w > 0.0)[..., None], p, x), lam
 
 
 def finalize(model: Model, x0, xf, qd, w, cfg: SimConfig):
@@ -235,13 +327,20 @@ def finalize(model: Model, x0, xf, qd, w, cfg: SimConfig):
     xf = jnp.where((touching & (lt > _EPS))[..., None], xf - dxt * frac[..., None], xf)
     v = (xf - x0) / dt
     speed = _norm(v)
-    asleep = speed < cfg.sleep_speed
+    asleep = speed < cfg.substep_sleep_speed
     xf = jnp.where(asleep[..., None], x0, xf)
     v = jnp.where(asleep[..., None], 0.0, v)
     speed = jnp.where(asleep, 0.0, speed)
     v = jnp.where((speed > cfg.max_speed)[..., None], v * (cfg.max_speed / jnp.maximum(speed, _EPS))[..., None], v)
     free = (w > 0.0)[..., None]
     return jnp.where(free, xf, x0), jnp.where(free, v, 0.0)
+
+
+def step_sleep(q_start, q, qd, w, cfg: SimConfig):
+    """Mirror of ``step_sleep_kernel``: particles slower than the sleep threshold over the whole
+    simulator step keep their start position and stop (XPBD's sleep test)."""
+    asleep = (_norm(q - q_start) / cfg.dt < cfg.step_sleep_speed) & (w > 0.0)
+    return jnp.where(asleep[..., None], q_start, q), jnp.where(asleep[..., None], 0.0, qd)
 
 
 def sim_step(model: Model, state: SimState, action, cfg: SimConfig) -> SimState:
@@ -255,10 +354,19 @@ def sim_step(model: Model, state: SimState, action, cfg: SimConfig) -> SimState:
     def substep(_, carry):
         q, qd = carry
         x0, x = predict(q, qd, w, cfg)
-        x = jax.lax.fori_loop(0, cfg.iterations, lambda _, x: solve(model, x, x0, w, cand, picker_q, cfg), x)
+        if cfg.solver == "xpbd":
+            # the multipliers start from zero every substep (XPBD's lambda is per time step)
+            lam = jnp.zeros(q.shape[:2] + (NUM_XPBD_SLOTS,), q.dtype)
+            x, _ = jax.lax.fori_loop(
+                0, cfg.iterations, lambda _, c: solve_xpbd(model, c[0], x0, w, c[1], cand, picker_q, cfg), (x, lam))
+        else:
+            x = jax.lax.fori_loop(0, cfg.iterations, lambda _, x: solve(model, x, x0, w, cand, picker_q, cfg), x)
         return finalize(model, x0, x, qd, w, cfg)
 
+    q_start = q
     q, qd = jax.lax.fori_loop(0, cfg.substeps, substep, (q, qd))
+    if cfg.step_sleep_speed > 0.0:
+        q, qd = step_sleep(q_start, q, qd, w, cfg)
     return state.replace(particle_q=q, particle_qd=qd, picker_q=picker_q, held=held)
 
 

@@ -371,6 +371,94 @@ def project_contacts(
     return p
 
 
+@wp.func
+def stencil_offset(k: int):
+    """(d_row, d_col) of stencil entry k: model.STENCIL, in the same order."""
+    dr = 0
+    dc = 0
+    if k == 0:
+        dc = 1
+    elif k == 1:
+        dc = -1
+    elif k == 2:
+        dr = 1
+    elif k == 3:
+        dr = -1
+    elif k == 4:
+        dr = 1
+        dc = 1
+    elif k == 5:
+        dr = 1
+        dc = -1
+    elif k == 6:
+        dr = -1
+        dc = 1
+    elif k == 7:
+        dr = -1
+        dc = -1
+    elif k == 8:
+        dc = 2
+    elif k == 9:
+        dc = -2
+    elif k == 10:
+        dr = 2
+    else:
+        dr = -2
+    return wp.vec2i(dr, dc)
+
+
+@wp.func
+def in_grid(r: int, c: int, nx: int, ny: int):
+    return r >= 0 and r < ny and c >= 0 and c < nx
+
+
+@wp.func
+def self_collision(
+    acc: wp.vec3,
+    cnt: float,
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    self_friction: float,
+    e: int,
+    i: int,
+    xi: wp.vec3,
+    wi: float,
+):
+    """Self-collision corrections of particle i against its candidate list, added to ``acc`` in
+    the list's order, and their count added to ``cnt``."""
+    rs = self_radius[e]
+    for kk in range(cand.shape[2]):
+        j = cand[e, i, kk]
+        if j < 0:
+            break  # the list is -1 padded at its end: most particles read one entry
+        wj = eff_w(inv_mass, held, e, j)
+        d = xi - x[e, j]
+        length = wp.length(d)
+        wsum = wi + wj
+        if length < rs and length > EPS and wsum > 0.0:
+            s = (wi / wsum) * ((rs - length) / length)
+            corr = d * s
+            # particle friction (FleX particleFriction): cancel the pair's relative tangential
+            # motion over the substep, up to friction x penetration, so folds do not slide open
+            n = d / length
+            rel = (xi - x0[e, i]) - (x[e, j] - x0[e, j])
+            rel_t = rel - n * wp.dot(rel, n)
+            lt = wp.length(rel_t)
+            if lt > EPS:
+                lim = self_friction * (rs - length)
+                frac = float(1.0)
+                if lt > lim:
+                    frac = lim / lt
+                corr = corr - rel_t * ((wi / wsum) * frac)
+            acc = acc + corr
+            cnt = cnt + 1.0
+    return acc, cnt
+
+
 @wp.kernel
 def solve_kernel(
     x: wp.array2d(dtype=wp.vec3),
@@ -406,37 +494,9 @@ def solve_kernel(
     acc = wp.vec3(0.0, 0.0, 0.0)
     cnt = 0.0
     for k in range(12):
-        dr = 0
-        dc = 0
-        # STENCIL of model.py, in the same order
-        if k == 0:
-            dc = 1
-        elif k == 1:
-            dc = -1
-        elif k == 2:
-            dr = 1
-        elif k == 3:
-            dr = -1
-        elif k == 4:
-            dr = 1
-            dc = 1
-        elif k == 5:
-            dr = 1
-            dc = -1
-        elif k == 6:
-            dr = -1
-            dc = 1
-        elif k == 7:
-            dr = -1
-            dc = -1
-        elif k == 8:
-            dc = 2
-        elif k == 9:
-            dc = -2
-        elif k == 10:
-            dr = 2
-        else:
-            dr = -2
+        o = stencil_offset(k)
+        dr = o[0]
+        dc = o[1]
         rj = r + dr
         cj = c + dc
         stiff = stiffness[e, k]
@@ -451,37 +511,195 @@ def solve_kernel(
                 acc = acc + d * s
                 cnt = cnt + 1.0
     if use_self != 0:
-        rs = self_radius[e]
-        for kk in range(cand.shape[2]):
-            j = cand[e, i, kk]
-            if j < 0:
-                break  # the list is -1 padded at its end: most particles read one entry
-            wj = eff_w(inv_mass, held, e, j)
-            d = xi - x[e, j]
-            length = wp.length(d)
-            wsum = wi + wj
-            if length < rs and length > EPS and wsum > 0.0:
-                s = (wi / wsum) * ((rs - length) / length)
-                corr = d * s
-                # particle friction (FleX particleFriction): cancel the pair's relative tangential
-                # motion over the substep, up to friction x penetration, so folds do not slide open
-                n = d / length
-                rel = (xi - x0[e, i]) - (x[e, j] - x0[e, j])
-                rel_t = rel - n * wp.dot(rel, n)
-                lt = wp.length(rel_t)
-                if lt > EPS:
-                    lim = self_friction * (rs - length)
-                    frac = float(1.0)
-                    if lt > lim:
-                        frac = lim / lt
-                    corr = corr - rel_t * ((wi / wsum) * frac)
-                acc = acc + corr
-                cnt = cnt + 1.0
+        acc, cnt = self_collision(acc, cnt, x, x0, inv_mass, held, cand, self_radius, self_friction, e, i, xi, wi)
     p = xi
     if cnt > 0.0:
         p = xi + acc * (relaxation / wp.max(cnt, 1.0))
     p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
     x_out[e, i] = p
+
+
+# --- XPBD (SimConfig.solver = "xpbd") -------------------------------------------------------
+# Material in physical units (compliance per constraint scaled by its rest length and the cell
+# area, see state.xpbd_coefficients), so refining the grid refines the same cloth instead of
+# stiffening it, as PBD's per-pass stiffness does.
+#
+# Jacobi, in the same gather layout as the PBD pass: every thread owns one particle and recomputes
+# each constraint it is in from the iteration's input positions. The multiplier lambda is stored
+# per (particle, constraint) pair, not per constraint: a thread writes only its own slots, so there
+# are no atomics and no write races, and both (all three, for a bend) owners of a constraint evaluate
+# the same expression of the same inputs, so their copies agree. Jacobi applies every constraint's
+# correction at once; to keep that from overshooting, each particle's mass is split evenly over its
+# constraints (mass splitting): a constraint sees particle i with inverse mass n_i w_i. This scales the
+# step, not the fixed point: lambda and the positions move by the same delta-lambda, so a converged
+# pass satisfies XPBD's C + alpha~ lambda = 0 exactly as Gauss-Seidel would. Few iterations per
+# substep and many substeps ("small steps") then converge towards the implicit dynamics of that
+# material, independent of the grid.
+#
+# Bending: the PBD +-2 distance springs are flat at zero bend angle (their length changes with the
+# square of the angle), so their resistance depends on the pass count, not on a material constant.
+# XPBD uses instead, per grid line, the discrete curvature v = x[i - d] - 2 x[i] + x[i + d] with
+# constraint C = |v| and compliance spacing^3 / (D x other spacing): its energy |v|^2 / (2 alpha)
+# integrates D / 2 x curvature^2 over the cell, the quadratic (isometric) bending model restricted to
+# the grid lines, whose stiffness is the material's D at every resolution.
+
+
+@wp.func
+def bend_shift(oo: int):
+    """Slot oo of a direction's three bends: centred on the particle (0), on its +1 (1), -1 (2)."""
+    o = int(0)
+    if oo == 1:
+        o = 1
+    elif oo == 2:
+        o = -1
+    return o
+
+
+@wp.func
+def xpbd_valence(stiffness: wp.array2d(dtype=float), e: int, r: int, c: int, nx: int, ny: int):
+    """Number of XPBD constraints on particle (r, c): stretch and shear entries, then per direction
+    the bends centred on it, on its +1 and on its -1 neighbour."""
+    n = float(0.0)
+    for k in range(8):
+        o = stencil_offset(k)
+        if stiffness[e, k] > 0.0 and in_grid(r + o[0], c + o[1], nx, ny):
+            n = n + 1.0
+    for dirn in range(2):
+        dr = int(0)
+        dc = int(1)
+        kb = int(8)
+        if dirn == 1:
+            dr = 1
+            dc = 0
+            kb = 10
+        if stiffness[e, kb] > 0.0:
+            for oo in range(3):
+                sh = bend_shift(oo)
+                rc = r + sh * dr
+                cc = c + sh * dc
+                if in_grid(rc - dr, cc - dc, nx, ny) and in_grid(rc + dr, cc + dc, nx, ny):
+                    n = n + 1.0
+    return n
+
+
+@wp.kernel
+def solve_xpbd_kernel(
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    rest: wp.array2d(dtype=float),
+    stiffness: wp.array2d(dtype=float),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    nx: int,
+    ny: int,
+    relaxation: float,
+    a_stretch: float,
+    a_shear: float,
+    a_bend: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    lam: wp.array3d(dtype=float),
+    x_out: wp.array2d(dtype=wp.vec3),
+):
+    """One Jacobi pass of the XPBD stencil constraints (stretch, shear, grid-line bending), then
+    self-collision averaged as in the PBD pass, then contact projection. ``lam`` [E, N, slots] is
+    read and written in place: each thread touches only its own particle's slots."""
+    e, i = wp.tid()
+    xi = x[e, i]
+    wi = eff_w(inv_mass, held, e, i)
+    if wi <= 0.0:
+        x_out[e, i] = xi
+        return
+    r = i // nx
+    c = i - r * nx
+    nwi = xpbd_valence(stiffness, e, r, c, nx, ny) * wi
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(8):
+        o = stencil_offset(k)
+        rj = r + o[0]
+        cj = c + o[1]
+        if stiffness[e, k] > 0.0 and in_grid(rj, cj, nx, ny):
+            j = rj * nx + cj
+            nwj = xpbd_valence(stiffness, e, rj, cj, nx, ny) * eff_w(inv_mass, held, e, j)
+            d = xi - x[e, j]
+            length = wp.length(d)
+            rl = rest[e, k]
+            alpha = a_shear * rl * rl
+            if k < 4:
+                alpha = a_stretch * rl * rl
+            den = nwi + nwj + alpha
+            if length > EPS and den > 0.0:
+                dl = relaxation * (-(length - rl) - alpha * lam[e, i, k]) / den
+                acc = acc + d * (wi * dl / length)
+                lam[e, i, k] = lam[e, i, k] + dl
+    slot = int(8)
+    for dirn in range(2):
+        dr = int(0)
+        dc = int(1)
+        kb = int(8)
+        spacing = rest[e, 0]
+        if dirn == 1:
+            dr = 1
+            dc = 0
+            kb = 10
+            spacing = rest[e, 2]
+        alpha = a_bend * (spacing * spacing) * (spacing * spacing)
+        for oo in range(3):
+            sh = bend_shift(oo)
+            rc = r + sh * dr
+            cc = c + sh * dc
+            if stiffness[e, kb] > 0.0 and in_grid(rc - dr, cc - dc, nx, ny) and in_grid(rc + dr, cc + dc, nx, ny):
+                im = (rc - dr) * nx + (cc - dc)
+                ic = rc * nx + cc
+                ip = (rc + dr) * nx + (cc + dc)
+                v = x[e, im] - 2.0 * x[e, ic] + x[e, ip]
+                length = wp.length(v)
+                nwm = xpbd_valence(stiffness, e, rc - dr, cc - dc, nx, ny) * eff_w(inv_mass, held, e, im)
+                nwc = xpbd_valence(stiffness, e, rc, cc, nx, ny) * eff_w(inv_mass, held, e, ic)
+                nwp = xpbd_valence(stiffness, e, rc + dr, cc + dc, nx, ny) * eff_w(inv_mass, held, e, ip)
+                den = nwm + 4.0 * nwc + nwp + alpha
+                if length > EPS and den > 0.0:
+                    dl = relaxation * (-length - alpha * lam[e, i, slot]) / den
+                    coef = float(1.0)
+                    if oo == 0:
+                        coef = -2.0
+                    acc = acc + v * (coef * wi * dl / length)
+                    lam[e, i, slot] = lam[e, i, slot] + dl
+            slot = slot + 1
+    p = xi + acc
+    if use_self != 0:
+        acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
+                                      self_friction, e, i, xi, wi)
+        if cnt_s > 0.0:
+            p = p + acc_s * (relaxation / wp.max(cnt_s, 1.0))
+    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
+    x_out[e, i] = p
+
+
+@wp.kernel
+def step_sleep_kernel(
+    q_start: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    dt: float,
+    sleep_speed: float,
+    q: wp.array2d(dtype=wp.vec3),
+    qd: wp.array2d(dtype=wp.vec3),
+):
+    """XPBD's sleep test, over the whole simulator step: slower free particles keep their start
+    position and stop. In place on q, qd."""
+    e, i = wp.tid()
+    if eff_w(inv_mass, held, e, i) > 0.0:
+        if wp.length(q[e, i] - q_start[e, i]) / dt < sleep_speed:
+            q[e, i] = q_start[e, i]
+            qd[e, i] = wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.kernel

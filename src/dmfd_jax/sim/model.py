@@ -28,6 +28,14 @@ STENCIL: tuple[tuple[int, int, int], ...] = (
     (0, 2, 2), (0, -2, 2), (2, 0, 2), (-2, 0, 2),
 )
 NUM_STENCIL = len(STENCIL)
+# The XPBD solver (SimConfig.solver = "xpbd") keeps the first 8 entries (stretch, shear) as distance
+# constraints and replaces the +-2 distance entries by grid-line bending: per direction
+# (d_row, d_col, the +-2 stencil entry whose stiffness > 0 enables it), one constraint on each
+# particle triple (i - d, i, i + d). Each particle holds a multiplier for each constraint it is in:
+# the 8 stencil entries, then per direction the bends centred on it, on its +1 and on its -1 neighbour.
+NUM_XPBD_STENCIL = 8
+BEND_DIRECTIONS: tuple[tuple[int, int, int], ...] = ((0, 1, 8), (1, 0, 10))
+NUM_XPBD_SLOTS = NUM_XPBD_STENCIL + 3 * len(BEND_DIRECTIONS)
 # Particles this close in the grid (|d_row| <= 2 and |d_col| <= 2) never self-collide: they
 # are held apart by the stencil constraints already (FleX's self-collide filter does the same).
 SELF_COLLISION_FILTER = 2

@@ -1,4 +1,5 @@
-"""Open-loop picker motions for tests, studies and demos (not task experts).
+"""Open-loop picker motions for tests, studies and demos (not task experts), and the hanging-cloth
+scene that the resolution tests and study share.
 
 A grasped particle moves exactly with its picker, so a waypoint path for the particle is a
 picker path: action = displacement / (steps_per_action x picker_speed), clipped to [-1, 1].
@@ -8,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .state import SimConfig
+from .model import Model, cloth_model, flat_grid_positions, spacing_for
+from .state import SimConfig, SimState, make_state
 
 
 def path_to_actions(waypoints: np.ndarray, cfg: SimConfig, pick: float = 1.0) -> np.ndarray:
@@ -44,3 +46,21 @@ def hold_then_release(num_pickers: int, release_steps: int = 2, rise_steps: int 
     a[..., 3] = -1.0
     a[release_steps:, :, 1] = rise
     return a
+
+
+def hanging_cloth(n: int, side: float, top: float = 1.0) -> tuple[Model, SimState]:
+    """A square cloth of n x n particles hung by its two top corners at height ``top`` (m),
+    vertical in the xy plane and unstretched at the start; the picker is parked out of reach."""
+    s = spacing_for(side, n)
+    model = cloth_model(1, n, n, spacing_x=s, spacing_z=s)
+    g = flat_grid_positions(n, n, s, s, height=top).reshape(1, n, n, 3)
+    g[..., 1] = top - (g[..., 2] - g[..., 2].min())
+    g[..., 2] = 0.0
+    w = np.ones((1, n * n), np.float32)
+    w[0, 0] = w[0, n - 1] = 0.0
+    return model, make_state(g.reshape(1, -1, 3), np.array([[[2.0, 2.0, 2.0]]], np.float32), inv_mass=w)
+
+
+def middle(n: int) -> list[int]:
+    """The middle index of n (odd), or the two middle ones (even)."""
+    return [n // 2] if n % 2 else [n // 2 - 1, n // 2]

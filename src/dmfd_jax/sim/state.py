@@ -53,6 +53,9 @@ def make_state(particle_q, picker_q, inv_mass=1.0, particle_qd=None) -> SimState
     return SimState(particle_q=q, particle_qd=qd, inv_mass=w, picker_q=pk, held=held)
 
 
+SOLVERS = ("pbd", "xpbd")
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Solver settings. Static (hashable): they set loop counts, so a change recompiles.
@@ -67,7 +70,10 @@ class SimConfig:
     damping:          viscous damping (1/s), v *= max(0, 1 - damping dt) each substep
     friction:         Coulomb coefficient for the ground and boxes
     max_speed:        particle speed clamp (m/s), keeps random-action rollouts finite
-    sleep_speed:      FleX sleepThreshold: slower particles keep their position (m/s)
+    sleep_speed:      FleX sleepThreshold: slower particles keep their position (m/s). PBD tests
+                      each substep, as FleX does; XPBD tests the whole simulator step instead,
+                      because its small substeps are too short for gravity alone to beat the
+                      threshold from rest (every particle would stay asleep)
     picker_speed:     picker displacement per simulator step at |action| = 1 (m)
     self_collision:   cloth self-collision on/off
     self_neighbours:  candidates per particle in the self-collision list
@@ -81,6 +87,18 @@ class SimConfig:
                       diagonal expert still lays its corner flat (chosen by one-episode CPU checks)
     self_search:      how Warp builds that list: "grid" (a uniform grid per env, O(N)) or
                       "brute" (all pairs, O(N^2)); both give the same list
+    solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
+                      material depends on the grid and the pass count); "xpbd": the material below,
+                      in physical units, so the cloth is the same at every resolution. Under "xpbd"
+                      the model's ``stiffness`` only says which stencil entries exist (> 0), and the
+                      +-2 entries become grid-line bending (see kernels.solve_xpbd_kernel)
+    density:          (xpbd) areal density of the cloth (kg/m^2); a free particle's mass is
+                      density x its grid cell's area, times 1 / the state's inv_mass (1 = free)
+    stretch_compliance: (xpbd) inverse of the membrane's 2-D Young's modulus (m/N); each +-1
+                      constraint's compliance is this x rest length^2 / cell area
+    shear_compliance: (xpbd) the same for the diagonal constraints (m/N)
+    bend_compliance:  (xpbd) inverse of the bending stiffness (1/(N m)); each grid-line bend's
+                      compliance is this x spacing^3 / the other spacing
     """
 
     dt: float = 0.01
@@ -99,6 +117,11 @@ class SimConfig:
     self_margin: float = 0.01
     self_friction: float = 0.3
     self_search: str = "grid"
+    solver: str = "pbd"
+    density: float = 0.2
+    stretch_compliance: float = 0.01
+    shear_compliance: float = 0.01
+    bend_compliance: float = 2e4
 
     def __post_init__(self):
         for name in ("steps_per_action", "substeps", "iterations", "self_neighbours"):
@@ -106,13 +129,26 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.self_search not in ("grid", "brute"):
             raise ValueError(f"SimConfig.self_search must be 'grid' or 'brute', got {self.self_search!r}")
-        for name in ("dt", "max_speed", "picker_speed"):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"SimConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        for name in ("stretch_compliance", "shear_compliance", "bend_compliance"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("dt", "max_speed", "picker_speed", "density"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
 
     @property
     def substep_dt(self) -> float:
         return self.dt / self.substeps
+
+    @property
+    def substep_sleep_speed(self) -> float:
+        return self.sleep_speed if self.solver == "pbd" else 0.0
+
+    @property
+    def step_sleep_speed(self) -> float:
+        return self.sleep_speed if self.solver == "xpbd" else 0.0
 
 
 CLOTH_CONFIG = SimConfig()
@@ -136,3 +172,11 @@ def pin_inside_box(state: SimState, center, half, margin: float = 0.0) -> SimSta
     h = jnp.asarray(half, jnp.float32).reshape(-1, 1, 3) + margin
     inside = jnp.all(jnp.abs(state.particle_q - c) <= h, axis=-1)
     return state.replace(inv_mass=jnp.where(inside, 0.0, state.inv_mass))
+
+
+def xpbd_coefficients(cfg: SimConfig) -> tuple[float, float, float]:
+    """(stretch, shear, bend) compliance x density / substep dt^2: a constraint's compliance over
+    the substep, in units of its particles' mass, is this times rest length^2 (stretch, shear) or
+    spacing^4 (bend), because a particle's mass is density x cell area and the area cancels."""
+    s = cfg.density / cfg.substep_dt ** 2
+    return cfg.stretch_compliance * s, cfg.shear_compliance * s, cfg.bend_compliance * s

@@ -16,8 +16,8 @@ import warp as wp
 
 from .. import warp_bridge
 from . import kernels as K
-from .model import Model
-from .state import SimConfig, SimState
+from .model import NUM_XPBD_SLOTS, Model
+from .state import SimConfig, SimState, xpbd_coefficients
 
 _A2F = wp.array2d(dtype=float)
 _A1F = wp.array(dtype=float)
@@ -34,6 +34,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
     gdt = cfg.gravity * dt
     damp = max(0.0, 1.0 - cfg.damping * dt)
     use_self = 1 if cfg.self_collision else 0
+    xpbd = cfg.solver == "xpbd"
+    a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
 
     def env_step(
         rest: _A2F, stiffness: _A2F, contact_radius: _A1F, self_radius: _A1F,
@@ -44,20 +46,20 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         q: _A2V, qd: _A2V, picker_q: _A2V, held: _A2I,
         x0: _A2V, xa: _A2V, cand: _A3I, cand_d: _A3F,
         g_origin: _A1V, g_cell: _A1F, g_dims: _A2I, g_count: _A2I, g_start: _A2I,
-        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I,
+        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I, q_start: _A2V, lam: _A3F,
     ):
         # every argument has the env axis first: CPU steps split the batch over threads
         warp_bridge.over_env_slices(step_envs, (
             rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
             picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
             q, qd, picker_q, held, x0, xa, cand, cand_d,
-            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order))
+            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam))
 
     def step_envs(
         rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
         picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
         q, qd, picker_q, held, x0, xa, cand, cand_d,
-        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order,
+        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam,
     ):
         num_envs, n = q_in.shape[0], q_in.shape[1]
         dims = (num_envs, n)
@@ -90,26 +92,40 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                           inputs=[q, self_radius, cfg.self_margin, nx, g_origin, g_cell, g_dims, g_count,
                                   g_start, g_order],
                           outputs=[cand, cand_d])
+            if cfg.step_sleep_speed > 0.0:
+                wp.copy(q_start, q)
             for _ in range(cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
                           inputs=[inv_mass, held, qd, gdt, damp, dt], outputs=[x0, q])
                 # SOLVE (Jacobi ping-pong between q and xa)
                 src, dst = q, xa
+                if xpbd:
+                    lam.zero_()  # XPBD's multipliers start from zero every substep
                 for _ in range(cfg.iterations):
-                    wp.launch(K.solve_kernel, dim=dims,
-                              inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
-                                      use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
-                                      box_center, box_half, picker_q, picker_radius],
-                              outputs=[dst])
+                    if xpbd:
+                        wp.launch(K.solve_xpbd_kernel, dim=dims,
+                                  inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
+                                          use_self, cfg.self_friction, nx, ny, cfg.relaxation, a_stretch, a_shear,
+                                          a_bend, contact_radius, box_center, box_half, picker_q, picker_radius],
+                                  outputs=[lam, dst])
+                    else:
+                        wp.launch(K.solve_kernel, dim=dims,
+                                  inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
+                                          use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
+                                          box_center, box_half, picker_q, picker_radius],
+                                  outputs=[dst])
                     src, dst = dst, src
                 # FINALIZE (reads src, writes q and qd element-wise: in place is safe)
                 wp.launch(K.finalize_kernel, dim=dims,
                           inputs=[x0, src, inv_mass, held, contact_radius, box_center, box_half,
-                                  gdt, damp, dt, cfg.friction, cfg.sleep_speed, cfg.max_speed],
+                                  gdt, damp, dt, cfg.friction, cfg.substep_sleep_speed, cfg.max_speed],
                           outputs=[q, qd])
+            if cfg.step_sleep_speed > 0.0:
+                wp.launch(K.step_sleep_kernel, dim=dims,
+                          inputs=[q_start, inv_mass, held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
 
-    return warp_bridge.callable_(env_step, num_outputs=16, graph_mode=graph_mode)
+    return warp_bridge.callable_(env_step, num_outputs=18, graph_mode=graph_mode)
 
 
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
@@ -125,7 +141,9 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
     dims = {"q": (e, n), "qd": (e, n), "picker_q": (e, p), "held": (e, p),
             "x0": (e, n), "xa": (e, n), "cand": (e, n, k), "cand_d": (e, n, k),
             "g_origin": (e,), "g_cell": (e,), "g_dims": (e, 3), "g_count": (e, cells), "g_start": (e, cells),
-            "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn)}
+            "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn),
+            "q_start": (e, n) if cfg.step_sleep_speed > 0.0 else (e, 1),
+            "lam": (e, n, NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1)}
     out = fn(
         model.rest, model.stiffness, model.contact_radius, model.self_radius,
         model.box_center, model.box_half, model.picker_radius, model.pick_distance,
