@@ -7,15 +7,15 @@ cloth settles. The measure is the issue's: the mean distance between the four gr
 final positions at a resolution and at the reference resolution (target <= 1 cm).
 
 ``--solvers pbd xpbd`` runs each solver against its own reference grid and, for XPBD, also
-against the PBD reference (the reference FleX solver at 120 x 120, 30 passes). ``--hang`` adds
-the hanging-cloth sag at every resolution (and the reference): the same cloth hung by its two
-top corners, the drop of its top edge's midpoint below them after ``--hang-steps`` env steps
+against the PBD reference (the reference FleX solver at 120 x 120, 30 passes). ``--measures hang``
+measures the hanging-cloth sag at every resolution (and the reference): the same cloth hung by its
+two top corners, the drop of its top edge's midpoint below them after ``--hang-steps`` env steps
 (target: within 5 % across resolutions). XPBD runs at ``sim.defaults``' substeps and
 iterations whatever ``--iterations`` says.
 
     python experiments/resolution_study.py                    # default sweep (PBD)
     python experiments/resolution_study.py --resolutions 30 40 --iterations 10 20
-    python experiments/resolution_study.py --solvers pbd xpbd --resolutions 40 --iterations 10 --hang
+    python experiments/resolution_study.py --solvers pbd xpbd --resolutions 40 --iterations 10 --measures fold hang
 
 Writes JSON records, each stamped with the commit and the command, to
 experiments/results/resolution_study_<device>.json.
@@ -73,10 +73,10 @@ def solver_config(solver: str, iterations: int, substeps: int = 4) -> sim.SimCon
 
 
 def run_hang(n: int, cfg: sim.SimConfig, steps: int) -> tuple[float, float, float]:
-    """The cloth hung by its two top corners, vertical and unstretched at the start: the drop (m)
+    """The cloth hung by its two top corners 2 m up, vertical and unstretched at the start: the drop (m)
     of the top edge's midpoint below the corners and of the bottom edge's midpoint below its start,
     after ``steps`` env steps, and the wall time."""
-    model, state = scripted.hanging_cloth(n, SIDE)
+    model, state = scripted.hanging_cloth(n, SIDE, top=2.0)  # high enough that no grid reaches the floor
     t0 = time.perf_counter()
     final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
     qf = np.asarray(jax.block_until_ready(final.particle_q))[0].reshape(n, n, 3)
@@ -114,15 +114,15 @@ def main(argv=None) -> int:
     ap.add_argument("--self-radius", type=float, default=None,
                     help="self-collision distance (m) at every resolution; default: each grid's spacing")
     ap.add_argument("--solvers", nargs="+", default=["pbd"], choices=sim.SOLVERS)
-    ap.add_argument("--hang", action="store_true", help="add the hanging-cloth sag at every resolution")
-    ap.add_argument("--hang-steps", type=int, default=25, help="env steps of the hanging cloth (0.08 s each)")
+    ap.add_argument("--measures", nargs="+", default=["fold"], choices=("fold", "hang"))
+    ap.add_argument("--hang-steps", type=int, default=12, help="env steps of the hanging cloth (0.08 s each)")
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
     device = provenance.device_name()
     stamp = {"device": device, "commit": provenance.commit(), "command": provenance.command(argv)}
     records = []
     refs = {}
-    for solver in args.solvers:
+    for solver in args.solvers if "fold" in args.measures else []:
         ref_it = args.reference_iterations
         ref, t_ref = run_fold(args.reference, ref_it, self_radius=args.self_radius, solver=solver)
         refs[solver] = ref
@@ -149,16 +149,15 @@ def main(argv=None) -> int:
                                     "seconds": round(t, 2)})
                     print(f"{solver:>6s} {n:4d} {it:6d} {vs:>5s} {100 * err.mean():21.2f} {100 * err.max():9.2f}",
                           flush=True)
-        if args.hang:
-            for n in sorted(set(args.resolutions) | {args.reference}):
-                its = [args.reference_iterations if n >= args.reference else args.iterations[0]]
-                cfg = solver_config(solver, its[0])
-                top, bottom, t = run_hang(n, cfg, args.hang_steps)
-                records.append({**stamp, "measure": "hang", "solver": solver, "resolution": n,
-                                "iterations": cfg.iterations, "substeps": cfg.substeps, "env_steps": args.hang_steps,
-                                "top_sag_m": top, "bottom_drop_m": bottom, "seconds": round(t, 2)})
-                print(f"hang {solver} {n}x{n} ({cfg.substeps} substeps x {cfg.iterations} passes): top edge sags "
-                      f"{100 * top:.2f} cm, bottom edge drops {100 * bottom:.2f} cm ({t:.0f} s)", flush=True)
+    for solver in args.solvers if "hang" in args.measures else []:
+        for n in sorted(set(args.resolutions) | {args.reference}):
+            cfg = solver_config(solver, args.reference_iterations if n >= args.reference else args.iterations[0])
+            top, bottom, t = run_hang(n, cfg, args.hang_steps)
+            records.append({**stamp, "measure": "hang", "solver": solver, "resolution": n,
+                            "iterations": cfg.iterations, "substeps": cfg.substeps, "env_steps": args.hang_steps,
+                            "top_sag_m": top, "bottom_drop_m": bottom, "seconds": round(t, 2)})
+            print(f"hang {solver} {n}x{n} ({cfg.substeps} substeps x {cfg.iterations} passes): top edge sags "
+                  f"{100 * top:.2f} cm, bottom edge drops {100 * bottom:.2f} cm ({t:.0f} s)", flush=True)
     out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"resolution_study_{device}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(records, indent=1) + "\n")

@@ -583,6 +583,15 @@ def xpbd_valence(stiffness: wp.array2d(dtype=float), e: int, r: int, c: int, nx:
 
 
 @wp.kernel
+def xpbd_valence_kernel(stiffness: wp.array2d(dtype=float), nx: int, ny: int, valence: wp.array2d(dtype=float)):
+    """valence[e, i]: xpbd_valence of every particle, once per env step (it depends on the grid and
+    on which stencil entries exist only), so a pass reads it instead of recounting neighbours'."""
+    e, i = wp.tid()
+    r = i // nx
+    valence[e, i] = xpbd_valence(stiffness, e, r, i - r * nx, nx, ny)
+
+
+@wp.kernel
 def solve_xpbd_kernel(
     x: wp.array2d(dtype=wp.vec3),
     x0: wp.array2d(dtype=wp.vec3),
@@ -605,6 +614,7 @@ def solve_xpbd_kernel(
     box_half: wp.array2d(dtype=wp.vec3),
     picker_q: wp.array2d(dtype=wp.vec3),
     picker_radius: wp.array(dtype=float),
+    valence: wp.array2d(dtype=float),
     lam: wp.array3d(dtype=float),
     x_out: wp.array2d(dtype=wp.vec3),
 ):
@@ -619,7 +629,7 @@ def solve_xpbd_kernel(
         return
     r = i // nx
     c = i - r * nx
-    nwi = xpbd_valence(stiffness, e, r, c, nx, ny) * wi
+    nwi = valence[e, i] * wi
     acc = wp.vec3(0.0, 0.0, 0.0)
     for k in range(8):
         o = stencil_offset(k)
@@ -627,7 +637,7 @@ def solve_xpbd_kernel(
         cj = c + o[1]
         if stiffness[e, k] > 0.0 and in_grid(rj, cj, nx, ny):
             j = rj * nx + cj
-            nwj = xpbd_valence(stiffness, e, rj, cj, nx, ny) * eff_w(inv_mass, held, e, j)
+            nwj = valence[e, j] * eff_w(inv_mass, held, e, j)
             d = xi - x[e, j]
             length = wp.length(d)
             rl = rest[e, k]
@@ -661,9 +671,9 @@ def solve_xpbd_kernel(
                 ip = (rc + dr) * nx + (cc + dc)
                 v = x[e, im] - 2.0 * x[e, ic] + x[e, ip]
                 length = wp.length(v)
-                nwm = xpbd_valence(stiffness, e, rc - dr, cc - dc, nx, ny) * eff_w(inv_mass, held, e, im)
-                nwc = xpbd_valence(stiffness, e, rc, cc, nx, ny) * eff_w(inv_mass, held, e, ic)
-                nwp = xpbd_valence(stiffness, e, rc + dr, cc + dc, nx, ny) * eff_w(inv_mass, held, e, ip)
+                nwm = valence[e, im] * eff_w(inv_mass, held, e, im)
+                nwc = valence[e, ic] * eff_w(inv_mass, held, e, ic)
+                nwp = valence[e, ip] * eff_w(inv_mass, held, e, ip)
                 den = nwm + 4.0 * nwc + nwp + alpha
                 if length > EPS and den > 0.0:
                     dl = relaxation * (-length - alpha * lam[e, i, slot]) / den

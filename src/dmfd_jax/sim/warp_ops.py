@@ -46,20 +46,20 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         q: _A2V, qd: _A2V, picker_q: _A2V, held: _A2I,
         x0: _A2V, xa: _A2V, cand: _A3I, cand_d: _A3F,
         g_origin: _A1V, g_cell: _A1F, g_dims: _A2I, g_count: _A2I, g_start: _A2I,
-        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I, q_start: _A2V, lam: _A3F,
+        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I, q_start: _A2V, lam: _A3F, valence: _A2F,
     ):
         # every argument has the env axis first: CPU steps split the batch over threads
         warp_bridge.over_env_slices(step_envs, (
             rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
             picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
             q, qd, picker_q, held, x0, xa, cand, cand_d,
-            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam))
+            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence))
 
     def step_envs(
         rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
         picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
         q, qd, picker_q, held, x0, xa, cand, cand_d,
-        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam,
+        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence,
     ):
         num_envs, n = q_in.shape[0], q_in.shape[1]
         dims = (num_envs, n)
@@ -69,6 +69,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         wp.copy(held, held_in)
         if not use_self:
             cand.fill_(-1)
+        if xpbd:
+            wp.launch(K.xpbd_valence_kernel, dim=dims, inputs=[stiffness, nx, ny], outputs=[valence])
         for _ in range(cfg.steps_per_action):
             # PICKERS
             wp.launch(K.picker_kernel, dim=num_envs,
@@ -106,8 +108,9 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                     if xpbd:
                         wp.launch(K.solve_xpbd_kernel, dim=dims,
                                   inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
-                                          use_self, cfg.self_friction, nx, ny, cfg.relaxation, a_stretch, a_shear,
-                                          a_bend, contact_radius, box_center, box_half, picker_q, picker_radius],
+                                          use_self, cfg.self_friction, nx, ny, cfg.relaxation, a_stretch,
+                                          a_shear, a_bend, contact_radius, box_center, box_half, picker_q,
+                                          picker_radius, valence],
                                   outputs=[lam, dst])
                     else:
                         wp.launch(K.solve_kernel, dim=dims,
@@ -125,7 +128,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                 wp.launch(K.step_sleep_kernel, dim=dims,
                           inputs=[q_start, inv_mass, held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
 
-    return warp_bridge.callable_(env_step, num_outputs=18, graph_mode=graph_mode)
+    return warp_bridge.callable_(env_step, num_outputs=19, graph_mode=graph_mode)
 
 
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
@@ -143,7 +146,8 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
             "g_origin": (e,), "g_cell": (e,), "g_dims": (e, 3), "g_count": (e, cells), "g_start": (e, cells),
             "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn),
             "q_start": (e, n) if cfg.step_sleep_speed > 0.0 else (e, 1),
-            "lam": (e, n, NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1)}
+            "lam": (e, n, NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1),
+            "valence": (e, n) if cfg.solver == "xpbd" else (e, 1)}
     out = fn(
         model.rest, model.stiffness, model.contact_radius, model.self_radius,
         model.box_center, model.box_half, model.picker_radius, model.pick_distance,
