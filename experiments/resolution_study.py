@@ -105,6 +105,18 @@ def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | No
     return qf[corners], time.perf_counter() - t0
 
 
+class _Records(list):
+    """The records so far, rewritten to ``path`` after each one: a long sweep cut short keeps its results."""
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self.path = path
+
+    def append(self, rec) -> None:
+        super().append(rec)
+        self.path.write_text(json.dumps(list(self), indent=1) + "\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--resolutions", nargs="+", type=int, default=[20, 30, 40, 60])
@@ -120,7 +132,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     device = provenance.device_name()
     stamp = {"device": device, "commit": provenance.commit(), "command": provenance.command(argv)}
-    records = []
+    out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"resolution_study_{device}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    records = _Records(out)
     refs = {}
     for solver in args.solvers if "fold" in args.measures else []:
         ref_it = args.reference_iterations
@@ -158,9 +172,6 @@ def main(argv=None) -> int:
                             "top_sag_m": top, "bottom_drop_m": bottom, "seconds": round(t, 2)})
             print(f"hang {solver} {n}x{n} ({cfg.substeps} substeps x {cfg.iterations} passes): top edge sags "
                   f"{100 * top:.2f} cm, bottom edge drops {100 * bottom:.2f} cm ({t:.0f} s)", flush=True)
-    out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"resolution_study_{device}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(records, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
 

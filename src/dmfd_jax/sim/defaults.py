@@ -5,6 +5,8 @@ The reference FleX scenes use a particle spacing of 0.00625 m (the diagonal task
 coarser grid by default. This is a speed choice, not a fidelity one: PBD's stiffness depends on the
 resolution, so the 40 x 40 cloth folds stiffer than the reference grid (``experiments/resolution_study.py``
 compares a scripted diagonal fold at both; its target, 1 cm mean corner error, is not met).
+``cloth_config(n, solver="xpbd")`` selects the opt-in XPBD solver, whose material is set in physical
+units (state.SimConfig); it is not the default: it does not meet that target either yet.
 """
 
 from __future__ import annotations
