@@ -14,10 +14,21 @@ from __future__ import annotations
 
 from .model import STENCIL, Model, cloth_model, flat_grid_positions, reference_count, rope_model, spacing_for
 from .solver import BACKEND_STEPS, BACKENDS, rollout, sanitize_action, step, step_jit, validate
-from .state import CLOTH_CONFIG, ROPE_CONFIG, Control, SimConfig, SimState, as_control, make_state, pin_inside_box
+from .state import (
+    CLOTH_CONFIG,
+    ROPE_CONFIG,
+    SOLVERS,
+    Control,
+    SimConfig,
+    SimState,
+    as_control,
+    make_state,
+    pin_inside_box,
+)
 
 __all__ = [
-    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "BACKEND_STEPS", "STENCIL", "Control", "Model", "SimConfig", "SimState",
+    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "SOLVERS", "BACKEND_STEPS", "STENCIL", "Control", "Model",
+    "SimConfig", "SimState",
     "as_control", "cloth_model", "flat_grid_positions", "make_state", "pin_inside_box", "reference_count",
     "rope_model", "rollout", "sanitize_action", "spacing_for", "step", "step_jit", "validate",
 ]
