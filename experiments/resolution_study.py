@@ -76,7 +76,10 @@ def run_hang(n: int, cfg: sim.SimConfig, steps: int) -> tuple[float, float, floa
     """The cloth hung by its two top corners 2 m up, vertical and unstretched at the start: the drop (m)
     of the top edge's midpoint below the corners and of the bottom edge's midpoint below its start,
     after ``steps`` env steps, and the wall time."""
-    model, state = scripted.hanging_cloth(n, SIDE, top=2.0)  # high enough that no grid reaches the floor
+    # 2 m up so that no grid reaches the floor. Caveat: XPBD's small substeps move a particle by
+    # ~g dt^2 per substep, near float32's resolution at 2 m (which is coarser than below 1 m, where
+    # the tasks' cloth lives), so this scene understates XPBD's sag at the finest grids
+    model, state = scripted.hanging_cloth(n, SIDE, top=2.0)
     t0 = time.perf_counter()
     final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
     qf = np.asarray(jax.block_until_ready(final.particle_q))[0].reshape(n, n, 3)
