@@ -16,10 +16,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The whole CPU-backend suite (what CI runs), the slowest tests listed at the end. TEST_JOBS=auto (or N) spreads
-# the test files over the cores, each file on one worker (files share compiled programs and fixtures); the
-# default 0 runs in this process, as CI does until a parallel run of the whole suite has been timed on it.
-TEST_JOBS ?= 0
+# The whole CPU-backend suite (what CI runs), the slowest tests listed at the end. The test files are spread
+# over TEST_JOBS worker processes, each file on one worker (files share compiled programs and fixtures): most
+# of a test's time is XLA compiling on one thread, so two workers use a 2-core machine's second core.
+# TEST_JOBS=0 runs in this process; more than 2 adds workers that each hold their own JAX and Warp programs.
+TEST_JOBS ?= 2
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest tests -n $(TEST_JOBS) --dist loadfile --durations=20
 

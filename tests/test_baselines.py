@@ -207,13 +207,14 @@ def test_image_baseline_update(algo):
 
 
 # ------------------------------------------------------------------------------------------------
-def _setup(algo, obs_mode="state", after=None, **agent_kw):
+def _setup(algo, obs_mode="state", after=None, env_steps=1000, **agent_kw):
     """``agent_kw`` go in before the preset (it fills only fields left at their defaults); ``after``
-    replaces agent fields of the resolved config (for values equal to a default, e.g. gamma 0.9)."""
+    replaces agent fields of the resolved config (for values equal to a default, e.g. gamma 0.9);
+    ``env_steps`` is the chunk's length (one update per env step)."""
     base = dict(hidden_dim=64, batch_size=64, actor_lr=1e-3, critic_lr=1e-3)
     base.update(agent_kw)
-    c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode=obs_mode, num_envs=4, total_env_steps=1000,
-                                   chunk_env_steps=1000, demo_episodes=16, buffer_capacity=4000, eval_every=0,
+    c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode=obs_mode, num_envs=4, total_env_steps=env_steps,
+                                   chunk_env_steps=env_steps, demo_episodes=16, buffer_capacity=4000, eval_every=0,
                                    random_steps=100,
                                    eval_episodes=16, checkpoint_every=0, progress=False, tensorboard=False,
                                    agent=AgentConfig(**base)))
@@ -233,8 +234,8 @@ def _phat(fns, runner, params):
     return float(jax.jit(fns.evaluate)(runner, jax.random.PRNGKey(5), params)["normalized_performance"].mean())
 
 
-def _train(algo, chunks, obs_mode="state", after=None, **agent_kw):
-    c, fns, params, demos = _setup(algo, obs_mode, after, **agent_kw)
+def _train(algo, chunks, obs_mode="state", after=None, env_steps=1000, **agent_kw):
+    c, fns, params, demos = _setup(algo, obs_mode, after, env_steps, **agent_kw)
     runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
     first = _phat(fns, runner, params)
     chunk = jax.jit(fns.train_chunk)
@@ -258,8 +259,9 @@ def test_bc_reproduces_expert_and_ignores_online_rows():
 
 @pytest.mark.slow
 def test_bc_image_learns_probe():
-    """BC-image (the reference's 3-conv BC CNN) clones the expert from 16 px probe images."""
-    c, fns, params, demos, runner, first, last, m = _train("bc", 1, "image", batch_size=64)
+    """BC-image (the reference's 3-conv BC CNN) clones the expert from 16 px probe images in 200 updates
+    (its 4 x 4 convolutions' gradients cost ~0.1 s per batch on a CPU core)."""
+    c, fns, params, demos, runner, first, last, m = _train("bc", 1, "image", batch_size=32, env_steps=200)
     assert c.agent.encoder == "bc" and "ImageEncoder_0" in runner.agent.actor_params["params"]
     assert last > first + 0.3, (first, last)
 

@@ -89,16 +89,19 @@ def test_no_retrace_across_steps():
 
 
 @pytest.mark.slow
-def test_finite_under_2000_random_steps():
-    # a small cloth and the rope, 2,000 env steps of uniform random actions each
+@pytest.mark.parametrize("backend,steps", [("jax", 2000), ("warp", 300)])
+def test_finite_under_random_steps(backend, steps):
+    """A small cloth and the rope under uniform random actions stay finite and above the ground. The
+    2,000-step run is on the pure-JAX twin (one XLA program); on Warp's CPU path each env step is ~400
+    kernel launches, so it runs a shorter stretch (the twin is tested equal to it step by step)."""
     model, state = scenes.cloth(2, n=8, height=0.05, num_pickers=2)
     rng = np.random.default_rng(3)
-    acts = jnp.asarray(rng.uniform(-1, 1, (2000, 2, 2, 4)).astype(np.float32))
-    final, traj = sim.rollout(model, state, acts, CFG)
+    acts = jnp.asarray(rng.uniform(-1, 1, (steps, 2, 2, 4)).astype(np.float32))
+    final, traj = sim.rollout(model, state, acts, CFG, backend)
     assert bool(jnp.all(jnp.isfinite(traj))) and bool(jnp.all(jnp.isfinite(final.particle_qd)))
     assert float(jnp.min(traj[..., 1])) >= 0.0
     rope, rstate = scenes.rope(2)
-    final, traj = sim.rollout(rope, rstate, acts, scenes.TEST_ROPE)
+    final, traj = sim.rollout(rope, rstate, acts, scenes.TEST_ROPE, backend)
     assert bool(jnp.all(jnp.isfinite(traj))) and float(jnp.min(traj[..., 1])) >= 0.0
 
 
