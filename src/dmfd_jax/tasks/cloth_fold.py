@@ -189,8 +189,9 @@ class ClothFoldPlan(FoldPlan):
 # The pickers fly in at grasp height (the spheres just clear the cloth, where every particle within ~2.6 cm
 # horizontally is in reach) and grasp from straight above the corners once within 1.5 cm: an imitating policy
 # a centimetre off still grasps when it raises the flag. The first plan grasped from 2 cm outside the edge
-# after a 2 mm approach, a bottleneck its imitators could not hit. (``press``, the diagonal experts' pressing
-# grasp, is not used here: its effect on Cloth Fold's learning is unmeasured.)
+# after a 2 mm approach, a bottleneck its imitators could not hit. (``press``, the pinned diagonal expert's
+# pressing grasp, is not used here: with it the CPU budget's policies learned worse,
+# experiments/results/learning_cpu_press_cloth_fold.json.)
 CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015)
 
 
