@@ -2,8 +2,8 @@
 
 The regression test of issue #12: with the first diagonal expert (a grasp with half a millimetre of reach to
 spare), without demo noise, the offline phase or the value/state scaling, the policy never grasped and the
-run ended at p_hat 0. One seed of the 'cpu' budget's settings, the online phase cut to one iteration (CI
-time); experiments/learning_check.py measures all seeds of the full budget."""
+run ended at p_hat 0. One seed of the 'cpu' budget's settings with half its demos and the online phase cut
+to one iteration (CI time); experiments/learning_check.py measures all seeds of the full budget."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from dmfd_jax.train import TrainConfig, get_demos, make_env, make_train, resolve
 
 SEED = 1
 MIN_P_HAT = 0.5  # far above random actions and the first expert's imitators (0), below the expert
+DEMOS = 20  # half the budget's 40 (CI time: generating the cloth demos is most of the test)
 
 
 @pytest.mark.slow
@@ -24,7 +25,7 @@ def test_dmfd_learns_to_grasp_and_fold_cloth_fold_diag():
     c = resolve_config(TrainConfig(env="cloth_fold_diag", algo="dmfd", budget="cpu", num_seeds=1, seed=SEED,
                                    progress=False, tensorboard=False, eval_episodes=1))
     assert c.demo_noise > 0 and c.offline_updates > 0 and c.reward_norm and c.agent.obs_norm
-    c = dataclasses.replace(c, total_env_steps=c.num_envs, chunk_env_steps=c.num_envs)
+    c = dataclasses.replace(c, total_env_steps=c.num_envs, chunk_env_steps=c.num_envs, demo_episodes=DEMOS)
     env, params = make_env(c.env, c.num_envs, c.obs_mode)
     eval_env, _ = make_env(c.env, 1, c.obs_mode)
     demos, params = get_demos(c, env, params)
