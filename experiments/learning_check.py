@@ -79,7 +79,7 @@ def main(argv=None) -> list[dict]:
     import jax
 
     device = jax.devices()[0].platform
-    from dmfd_jax.provenance import commit
+    from dmfd_jax.provenance import commit, merge_record
 
     stamp = commit()
     done = []
@@ -89,12 +89,8 @@ def main(argv=None) -> list[dict]:
             rec = {**run_one(env, algo, a.seeds, a.run_root, a.extra), **base, "commit": stamp, "device": device,
                    "date": time.strftime("%Y-%m-%d")}
             print(json.dumps(rec), flush=True)
-            key = (rec["env"], rec["algo"], rec["budget"], rec["seeds"])
-            # read just before writing: another learning_check (or an edit) may have changed it since this began
-            records = json.loads(a.out.read_text()) if a.out.exists() else []
-            records = [r for r in records if (r["env"], r["algo"], r["budget"], r["seeds"]) != key] + [rec]
-            a.out.parent.mkdir(parents=True, exist_ok=True)
-            a.out.write_text(json.dumps(records, indent=1) + "\n")
+            # merged just before writing: another learning_check (or an edit) may have changed it since this began
+            merge_record(a.out, rec, ("env", "algo", "budget", "seeds"))
             done.append(rec)
     return done
 

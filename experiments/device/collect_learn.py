@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+from dmfd_jax.provenance import merge_record
+
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "experiments" / "results" / "learning_gpu.json"
 
@@ -42,15 +44,15 @@ def collect(files_at: Path, name: str) -> dict:
 
 
 def merge(rec: dict) -> None:
-    rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
-    key = lambda r: (r["env"], r["obs_mode"], r["algo"], r["env_steps"], r["device"])  # noqa: E731
-    rows = [r for r in rows if key(r) != key(rec)] + [rec]
-    RESULTS.write_text(json.dumps(sorted(rows, key=key), indent=1) + "\n")
+    merge_record(RESULTS, rec, ("env", "obs_mode", "algo", "env_steps", "device"), sort=True)
 
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         sys.exit(__doc__)
-    r = collect(Path(sys.argv[1]), sys.argv[2])
+    try:
+        r = collect(Path(sys.argv[1]), sys.argv[2])
+    except (OSError, KeyError, ValueError, IndexError) as err:  # a missing or partial run folder
+        sys.exit(f"error: {sys.argv[1]}/{sys.argv[2]} is not a complete gpu_learn.sh run: {err!r}")
     merge(r)
     print(json.dumps({k: v for k, v in r.items() if k != "curve"}, indent=1))

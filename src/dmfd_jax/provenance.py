@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -47,3 +48,20 @@ def device_info() -> dict:
     devs = jax.devices()
     return {"backend": jax.default_backend(), "device_kind": devs[0].device_kind, "count": len(devs),
             "devices": [str(d) for d in devs], "jax": jax.__version__}
+
+
+def merge_record(path, rec: dict, key_fields: tuple[str, ...], sort: bool = False) -> list[dict]:
+    """Write ``rec`` into the results JSON list at ``path``, replacing the record with the same values of
+    ``key_fields`` (a measurement re-run replaces its old figure; the others stay). The file is read just
+    before writing, so a concurrent writer's records are kept. Returns the records written."""
+    path = Path(path)
+    key = lambda r: tuple(r[f] for f in key_fields)  # noqa: E731
+    rows = json.loads(path.read_text()) if path.exists() else []
+    if not isinstance(rows, list):
+        raise ValueError(f"{path}: expected a JSON list of records, got {type(rows).__name__}")
+    rows = [r for r in rows if key(r) != key(rec)] + [rec]
+    if sort:
+        rows = sorted(rows, key=key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rows, indent=1) + "\n")
+    return rows
