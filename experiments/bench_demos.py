@@ -18,8 +18,9 @@ from pathlib import Path
 
 import jax
 
-from dmfd_jax import demos, provenance
 from dmfd_jax import env as dmfd_env
+from dmfd_jax import provenance
+from dmfd_jax.data import demos
 
 ROOT = Path(__file__).resolve().parents[1]
 

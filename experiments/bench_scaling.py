@@ -1,4 +1,4 @@
-"""Seed throughput of the trainer for 1..N devices (seeds split over a device mesh, dmfd_jax.parallel).
+"""Seed throughput of the trainer for 1..N devices (seeds split over a device mesh, dmfd_jax.training.parallel).
 
 Weak scaling by default: ``--seeds-per-device`` seeds on every device, so n devices train n times as
 many seeds; ``--num-seeds`` fixes the seed count instead (strong scaling; every device count must
@@ -65,8 +65,8 @@ def measure(a, n: int, env, params, demos) -> dict:
     import jax
 
     from dmfd_jax.agents import AgentConfig
-    from dmfd_jax.parallel import put_replicated, put_seeds
     from dmfd_jax.train import TrainConfig, jitted_train, resolve_config, seed_keys, train_mesh
+    from dmfd_jax.training.parallel import put_replicated, put_seeds
 
     seeds = a.num_seeds if a.num_seeds is not None else n * a.seeds_per_device
     cfg = resolve_config(TrainConfig(

@@ -21,8 +21,9 @@ from pathlib import Path
 
 import jax
 
-from dmfd_jax import demos, provenance
 from dmfd_jax import env as dmfd_env
+from dmfd_jax import provenance
+from dmfd_jax.data import demos
 from dmfd_jax.provenance import device_name
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import jax
 
-from dmfd_jax import demos, env
+from dmfd_jax import env
+from dmfd_jax.data import demos
 
 
 def main(argv=None) -> int:

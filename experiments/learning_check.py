@@ -30,7 +30,7 @@ def baselines(env_name: str, episodes: int) -> dict:
     """p_hat(H) of uniform random actions and of the expert over ``episodes`` evaluation episodes."""
     import jax
 
-    from dmfd_jax import demos
+    from dmfd_jax.data import demos
     from dmfd_jax.train import evaluate_policy, make_env
 
     env, params = make_env(env_name, episodes, "state")

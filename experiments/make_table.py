@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--paper", action="store_true", help="also list the paper's entries we have no results for")
     p.add_argument("--out", default=None, help="output path without extension (writes .md and .csv)")
     args = p.parse_args(argv)
-    from dmfd_jax.table import load_records, table_rows, to_csv, to_markdown
+    from dmfd_jax.sweeps.table import load_records, table_rows, to_csv, to_markdown
 
     try:
         rows = table_rows(load_records(args.inputs), include_paper_only=args.paper)

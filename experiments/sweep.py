@@ -49,9 +49,9 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
     command = " ".join(shlex.quote(a) for a in [sys.executable, os.path.abspath(__file__), *argv])
-    from dmfd_jax.plots import plot_learning_curves
-    from dmfd_jax.sweep import SweepConfig, device_info, parse_overrides, plan, run_sweep
-    from dmfd_jax.table import evaluation_records, table_rows, to_csv, to_markdown
+    from dmfd_jax.sweeps.plots import plot_learning_curves
+    from dmfd_jax.sweeps.sweep import SweepConfig, device_info, parse_overrides, plan, run_sweep
+    from dmfd_jax.sweeps.table import evaluation_records, table_rows, to_csv, to_markdown
 
     out = args.out or os.path.join("runs", f"sweep_{args.env}_{args.obs_mode}")
     try:
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(2) from None
     print(f"command: {command}")
     print(f"device: {device_info()['devices']}")
-    from dmfd_jax.checkpoint import CheckpointError
+    from dmfd_jax.training.checkpoint import CheckpointError
 
     try:
         res = run_sweep(s, command=command)

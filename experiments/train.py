@@ -33,10 +33,10 @@ def main(config: TrainConfig) -> dict:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
 
-    from dmfd_jax import checkpoint as ckpt_lib
-    from dmfd_jax.checkpoint import Checkpointer, CheckpointError
-    from dmfd_jax.logging import Logger
     from dmfd_jax.train import check_resume, train
+    from dmfd_jax.training import checkpoint as ckpt_lib
+    from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError
+    from dmfd_jax.training.logging import Logger
 
     # Checks first: a failed start leaves the run folder as it was (nothing above wrote to it).
     ckpt_dir = os.path.join(config.run_dir, "checkpoints")

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmfd_jax import demos
 from dmfd_jax import env as dmfd_env
-from dmfd_jax.demos import DatasetError
+from dmfd_jax.data import demos
+from dmfd_jax.data.demos import DatasetError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dmfd_jax.agents import ALGOS, BASELINES, PRESETS, AgentConfig, losses, make_agent, resolve_agent_config
-from dmfd_jax.buffer import Transition
+from dmfd_jax.data.buffer import Transition
 from dmfd_jax.env import Observation
 from dmfd_jax.tasks.probe import collect_demos, make_probe, rsi_bank_from_demos
 from dmfd_jax.train import TrainConfig, make_train, resolve_config
@@ -189,7 +189,7 @@ def test_image_baseline_update(algo):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     else:
         # the reported target is DrQ's K = 2 average: view k of s' (per-sample shifts), its own a'_k
-        from dmfd_jax.buffer import random_shift
+        from dmfd_jax.data.buffer import random_shift
 
         key = jax.random.PRNGKey(1)
         k_next, _ = jax.random.split(key)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmfd_jax.buffer import Transition, example_row, make_buffer, random_shift
+from dmfd_jax.data.buffer import Transition, example_row, make_buffer, random_shift
 from dmfd_jax.env import Observation
 
 

@@ -1,11 +1,11 @@
-"""The config pipeline (dmfd_jax.config): budget -> preset -> per env -> user, where only None means unset."""
+"""The config pipeline (dmfd_jax.training.config): budget -> preset -> per env -> user, where only None means unset."""
 
 from __future__ import annotations
 
 import pytest
 
 from dmfd_jax.agents.config import AGENT_DEFAULTS, AgentConfig, resolve_agent_config
-from dmfd_jax.config import CPU_BUDGET, PAPER_LOOP, TrainConfig, resolve_config
+from dmfd_jax.training.config import CPU_BUDGET, PAPER_LOOP, TrainConfig, resolve_config
 
 
 def test_unset_fields_take_budget_then_paper_values():

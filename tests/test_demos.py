@@ -13,9 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from dmfd_jax import demos
 from dmfd_jax import env as dmfd_env
-from dmfd_jax.demos import DatasetError
+from dmfd_jax.data import demos
+from dmfd_jax.data.demos import DatasetError
 
 ROOT = Path(__file__).resolve().parents[1]
 

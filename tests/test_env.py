@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmfd_jax import demos
 from dmfd_jax import env as dmfd_env
+from dmfd_jax.data import demos
 from dmfd_jax.env import TimeStep
 
 SMALL = {"object.resolution": 8}

@@ -13,7 +13,7 @@ import pytest
 from dmfd_jax.agents import losses
 from dmfd_jax.agents.dmfd import PRESETS, AgentConfig, make_agent, resolve_agent_config
 from dmfd_jax.agents.networks import Actor, ImageEncoder, TwinCritic
-from dmfd_jax.buffer import Transition
+from dmfd_jax.data.buffer import Transition
 from dmfd_jax.env import Observation
 
 

@@ -26,7 +26,7 @@ import os, signal, sys
 import importlib.util
 import jax, numpy as np, tyro
 import dmfd_jax.train as T
-from dmfd_jax import checkpoint as C
+from dmfd_jax.training import checkpoint as C
 kill_at = int(os.environ.get("KILL_AT", "-1"))
 real_manifest = C.Checkpointer._write_manifest
 def manifest(self, step):

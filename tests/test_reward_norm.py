@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dmfd_jax.buffer import Transition
+from dmfd_jax.data.buffer import Transition
 from dmfd_jax.env import Observation
 from dmfd_jax.train import normalize_rewards
 

@@ -1,4 +1,4 @@
-"""Seeds split over a device mesh (dmfd_jax.parallel) on 4 CPU host devices: the same per-seed
+"""Seeds split over a device mesh (dmfd_jax.training.parallel) on 4 CPU host devices: the same per-seed
 results as one device, the Warp env under shard_map, sharded checkpoints, bad num_devices.
 
 JAX fixes its device count when it starts, so the multi-device runs happen in a subprocess
@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmfd_jax.parallel import resolve_num_devices
 from dmfd_jax.train import TrainConfig, max_traces
+from dmfd_jax.training.parallel import resolve_num_devices
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEVICES = 4

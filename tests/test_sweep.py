@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 from helpers import load_script
 
-from dmfd_jax import ablations, table
 from dmfd_jax.agents.dmfd import ALGOS
-from dmfd_jax.sweep import SweepConfig, method_config, methods, parse_overrides, plan
+from dmfd_jax.sweeps import ablations, table
+from dmfd_jax.sweeps.sweep import SweepConfig, method_config, methods, parse_overrides, plan
 from dmfd_jax.train import make_env, make_train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

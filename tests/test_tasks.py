@@ -310,7 +310,7 @@ def test_rope_bank_is_crumpled_and_centred(cache):
 
 
 def _expert_p_hat(name, episodes, cache, seed=0, **kw):
-    from dmfd_jax import demos
+    from dmfd_jax.data import demos
 
     e, params = dmfd_env.make(name, num_envs=episodes, cache_dir=cache, **kw)
     data = demos.generate(e, params, jax.random.key(seed), episodes)

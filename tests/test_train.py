@@ -17,9 +17,9 @@ import pytest
 from helpers import load_script, probe_setup, small_config
 
 from dmfd_jax.agents import AgentConfig
-from dmfd_jax.checkpoint import Checkpointer, CheckpointError
 from dmfd_jax.tasks.probe import make_probe
 from dmfd_jax.train import TrainConfig, evaluate_policy, jitted_train, make_train, resolve_config, rsi_mask, train
+from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

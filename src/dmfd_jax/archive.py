@@ -1,6 +1,6 @@
 """Arrays on disk, verified: an uncompressed ``.npz`` (no pickle) beside a JSON manifest that lists every
 array's shape, dtype and sha256. The format of the initial-state banks (:mod:`dmfd_jax.tasks.bank`) and of
-the demonstration datasets (:mod:`dmfd_jax.demos`), which add their own fields to the manifest."""
+the demonstration datasets (:mod:`dmfd_jax.data.demos`), which add their own fields to the manifest."""
 
 from __future__ import annotations
 

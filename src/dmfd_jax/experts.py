@@ -11,14 +11,14 @@ neither the trainer nor the Makefile.
     # behaviour cloning in your own code: regress t["action"] [J T, A] on t["obs"] [J T, D]
 
 ``rollout`` runs the task's expert (a jit-compiled, batched policy, ``batch`` episodes at a time)
-from bank resets and returns a :class:`~dmfd_jax.demos.Dataset`: plain NumPy arrays plus a metadata
-dict (the array table is in :mod:`dmfd_jax.demos`). ``obs_mode="image"`` adds the camera images
+from bank resets and returns a :class:`~dmfd_jax.data.demos.Dataset`: plain NumPy arrays plus a metadata
+dict (the array table is in :mod:`dmfd_jax.data.demos`). ``obs_mode="image"`` adds the camera images
 (uint8 [J, T + 1, S, S, 3]). A saved dataset is an uncompressed ``.npz`` (no pickle, readable with
 ``numpy.load`` alone) beside a JSON manifest holding each array's shape, dtype and sha256 and the
 hash of the env it was made for; :func:`load` checks them (and, given ``env``, that the dataset fits
-that env) and raises :class:`~dmfd_jax.demos.DatasetError` with one clear line otherwise.
+that env) and raises :class:`~dmfd_jax.data.demos.DatasetError` with one clear line otherwise.
 
-This module wraps :mod:`dmfd_jax.demos` (generation and storage) and :func:`dmfd_jax.env.make`;
+This module wraps :mod:`dmfd_jax.data.demos` (generation and storage) and :func:`dmfd_jax.env.make`;
 ``experiments/experts.py`` (``make experts``, ``dmfd-experts``) is the command-line form.
 """
 
@@ -28,9 +28,9 @@ import numbers
 
 import jax
 
-from . import demos as _demos
 from . import env as _env
-from .demos import Dataset, DatasetError, load, save, summary
+from .data import demos as _demos
+from .data.demos import Dataset, DatasetError, load, save, summary
 
 # Expert p_hat(H) the paper reports (reference_setup.md), for comparison only.
 PAPER_EXPERT = {"straighten_rope": 0.829, "cloth_fold": 0.706, "cloth_fold_diag_pinned": 0.906,

@@ -72,6 +72,6 @@ def try_write_episode_gif(env, params, act, path: str, size: int = VIDEO_SIZE) -
 
 
 def write_policy_gif(policy, path: str, seed_index: int = 0, key=None, size: int = 128, fps: float = 12.5) -> str:
-    """GIF of seed ``seed_index``'s deterministic policy from a :class:`dmfd_jax.sweep.Policy`."""
+    """GIF of seed ``seed_index``'s deterministic policy from a :class:`dmfd_jax.sweeps.sweep.Policy`."""
     actor = jax.tree.map(lambda x: x[seed_index], policy.actor_params)
     return write_episode_gif(policy.env, policy.params, lambda obs: policy.agent.act(actor, obs), path, key, size, fps)

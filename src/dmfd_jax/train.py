@@ -10,9 +10,9 @@
 Env params and demos are explicit arguments (not closures), so large arrays (RSI banks, demo
 images) are never baked into the compiled program as constants; ``in_axes=None`` shares them across
 seeds. :func:`jitted_train` returns a :class:`Trainer` that owns those programs, jitted once, with the
-seed axis split over ``num_devices`` devices (:mod:`dmfd_jax.parallel`: each device runs the vmap above
+seed axis split over ``num_devices`` devices (:mod:`dmfd_jax.training.parallel`: each device runs the vmap above
 on its seeds); :func:`train` is the outer Python loop over them, with ``progress_fn`` / ``on_eval``
-callbacks. The configuration and its resolution are :mod:`dmfd_jax.config` (re-exported here).
+callbacks. The configuration and its resolution are :mod:`dmfd_jax.training.config` (re-exported here).
 
 One *iteration* = every one of ``num_envs`` envs takes one step (the transitions go to the buffer,
 finished envs are reset, with RSI where a Bernoulli(rsi_prob) draw says so), then
@@ -36,8 +36,9 @@ from flax import struct
 from . import env as env_lib
 from .agents import losses
 from .agents.dmfd import ALGOS, AgentState, agent_augments, make_agent
-from .buffer import BufferState, make_buffer
-from .config import (  # noqa: F401  (re-exported: the config's names were train's before config.py)
+from .data.buffer import BufferState, make_buffer
+from .stats import describe as episode_stats  # noqa: F401  (re-exported: experiments/eval.py)
+from .training.config import (  # noqa: F401  (re-exported: the config's names were train's before config.py)
     CPU_BUDGET,
     CPU_BUDGET_PER_ENV,
     CPU_LEARNING,
@@ -53,8 +54,7 @@ from .config import (  # noqa: F401  (re-exported: the config's names were train
     resolve_budget,
     resolve_config,
 )
-from .parallel import put_replicated, put_seeds, resolve_num_devices, seed_mesh, seed_sharding, vmap_seeds
-from .stats import describe as episode_stats  # noqa: F401  (re-exported: experiments/eval.py)
+from .training.parallel import put_replicated, put_seeds, resolve_num_devices, seed_mesh, seed_sharding, vmap_seeds
 from .types import Observation, TimeStep, Transition
 
 
@@ -353,10 +353,10 @@ class Trainer:
       (:meth:`evaluator` gives the same program for another eval env)
 
     The seed axis is split over :attr:`mesh` (``config.num_devices``): each device runs the vmap on
-    its ``S / num_devices`` seeds (:func:`dmfd_jax.parallel.vmap_seeds`), and every output stays split
+    its ``S / num_devices`` seeds (:func:`dmfd_jax.training.parallel.vmap_seeds`), and every output stays split
     that way. Host arrays and uncommitted device arrays are moved by jit; arrays committed to other
     devices are jit's "incompatible devices" error, so :func:`train` places everything once up front
-    (:func:`dmfd_jax.parallel.put_seeds`, :func:`~dmfd_jax.parallel.put_replicated`). ``train_chunk``
+    (:func:`dmfd_jax.training.parallel.put_seeds`, :func:`~dmfd_jax.training.parallel.put_replicated`). ``train_chunk``
     carries a retrace guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it
     would recompile the whole chunk; another demo count, hence RSI-bank shape, needs another trainer)."""
 
@@ -432,7 +432,7 @@ def _shape_of(x) -> jax.ShapeDtypeStruct:
 def _check_resume_devices(saved_cfg: dict, directory: str, c: TrainConfig) -> None:
     """One-line CheckpointError when the checkpoint split the seeds over another device count
     (see RESUMABLE_FIELDS: the split changes per-seed results in the last bits)."""
-    from .checkpoint import CheckpointError
+    from .training.checkpoint import CheckpointError
 
     saved = saved_cfg.get("num_devices") or 1  # saved before sharding existed: one device
     if saved != c.num_devices:
@@ -444,10 +444,10 @@ def _check_resume_devices(saved_cfg: dict, directory: str, c: TrainConfig) -> No
 
 def check_resume(config: TrainConfig, directory: str):
     """What a run of ``config`` would resume from in the checkpoint folder ``directory``, checked
-    before anything is written (:func:`dmfd_jax.checkpoint.plan_resume`: the newest complete
+    before anything is written (:func:`dmfd_jax.training.checkpoint.plan_resume`: the newest complete
     checkpoint verifies and matches the config and device count); one-line CheckpointError
     otherwise. ``config.resume`` off: nothing to check."""
-    from .checkpoint import ResumePlan, plan_resume, read_saved_config
+    from .training.checkpoint import ResumePlan, plan_resume, read_saved_config
 
     if not config.resume:
         return ResumePlan(None, [], [])
@@ -564,16 +564,16 @@ def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None
 def get_demos(config: TrainConfig, env, params, key=None):
     """``(demos, params)``: demo transitions for the buffer, and ``params`` with the RSI references.
 
-    * probe envs: a :mod:`dmfd_jax.demos` dataset (:func:`dmfd_jax.tasks.probe.dataset`) loaded from
+    * probe envs: a :mod:`dmfd_jax.data.demos` dataset (:func:`dmfd_jax.tasks.probe.dataset`) loaded from
       ``config.demos_path`` or ``demo_episodes`` generated with ``env.expert_action``; the RSI bank is
       rebuilt from them.
-    * the real tasks: a :mod:`dmfd_jax.demos` dataset loaded from ``config.demos_path`` (checked
+    * the real tasks: a :mod:`dmfd_jax.data.demos` dataset loaded from ``config.demos_path`` (checked
       against the env) or generated with the task's expert; ``demos.with_demos`` adds RSI/IR.
     ``(None, params)`` when the preset uses no demos."""
     if not config.use_demos:
         return None, params
     key = jax.random.PRNGKey(config.seed + 104729) if key is None else key
-    from . import demos as demos_lib
+    from .data import demos as demos_lib
 
     if config.env in PROBE_ENVS:
         from .tasks.probe import collect_demos, rsi_bank_from_demos
@@ -619,7 +619,7 @@ def repeat_demos(demos: Transition, copies: int) -> Transition:
 
 
 def transitions_from_dataset(data) -> Transition:
-    """Flat buffer rows [J T, ...] from a :class:`dmfd_jax.demos.Dataset` (episode order)."""
+    """Flat buffer rows [J T, ...] from a :class:`dmfd_jax.data.demos.Dataset` (episode order)."""
     t = data.transitions()
     n = t["action"].shape[0]
     terminated = t["terminated"].astype(bool)

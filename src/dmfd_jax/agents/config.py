@@ -188,7 +188,7 @@ ALGOS: dict[str, Preset] = {**PRESETS, **BASELINES}
 
 def resolve_agent_config(config: AgentConfig, algo: str, env: str = "", budget: dict | None = None) -> AgentConfig:
     """Fill every field left ``None``, in order: the ``algo`` preset with its per-environment values for
-    ``env``, then ``budget`` (a budget's agent values, :func:`dmfd_jax.config.budget_values`), then
+    ``env``, then ``budget`` (a budget's agent values, :func:`dmfd_jax.training.config.budget_values`), then
     ``AGENT_DEFAULTS``. Fields set by the user are kept, whatever their value."""
     if algo not in ALGOS:
         raise ValueError(f"unknown ALGO {algo!r}; valid: {', '.join(ALGOS)}")

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from ..buffer import random_shift
+from ..data.buffer import random_shift
 from ..types import Observation, Transition
 from . import losses
 from .networks import ImageEncoder

@@ -106,7 +106,7 @@ class EnvParams:
     """Everything an env call reads besides its state; one compiled function serves all variants.
 
     bank:         initial-state bank
-    demos:        RSI references (None until demos are attached, see dmfd_jax.demos.with_demos)
+    demos:        RSI references (None until demos are attached, see dmfd_jax.data.demos.with_demos)
     reward_scale: [] float32 (reference 50)
     rsi_prob:     [] float32 RSI probability for this observation mode (0.2 state / 0.3 image);
                   the trainer draws ``rsi_mask = bernoulli(key, rsi_prob, [E])``
@@ -399,7 +399,7 @@ class TaskEnv:
         d = params.demos
         if d is None:
             raise ValueError("RSI needs expert demos in params.demos; attach a dataset with "
-                             "dmfd_jax.demos.with_demos(params, dataset)")
+                             "dmfd_jax.data.demos.with_demos(params, dataset)")
         episode = jnp.asarray(episode, jnp.int32)
         step = jnp.asarray(step, jnp.int32)
         s = SimState(particle_q=d.particle_q[episode, step], particle_qd=d.particle_qd[episode, step],
@@ -482,7 +482,7 @@ class TaskEnv:
             d = params.demos
             if d is None:
                 raise ValueError("rsi_mask given but params.demos is None; attach expert demos with "
-                                 "dmfd_jax.demos.with_demos(params, dataset) or pass rsi_mask=None")
+                                 "dmfd_jax.data.demos.with_demos(params, dataset) or pass rsi_mask=None")
             ep = jax.random.randint(k_ep, (e,), 0, d.num_episodes)
             k = jax.random.randint(k_step, (e,), 0, min(d.horizon, self.horizon))
             fresh = tree_where(jnp.asarray(rsi_mask, bool), self._from_demos(params, ep, k), fresh)

@@ -70,7 +70,7 @@ class ProbeEnv:
         return self.dim
 
     def dataset_key(self) -> dict:
-        """What a demonstration dataset of this env must match (:func:`dmfd_jax.demos.env_hash`)."""
+        """What a demonstration dataset of this env must match (:func:`dmfd_jax.data.demos.env_hash`)."""
         return {"probe": {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                           if f.name not in ("num_envs", "obs_mode", "obs_modes")}}
 
@@ -201,9 +201,9 @@ def _collect(env, policy, rounds: int, params, key) -> Transition:
 
 
 def dataset(env: ProbeEnv, demos: Transition):
-    """:func:`collect_demos`' transitions as a :mod:`dmfd_jax.demos` dataset (``demos.save`` writes it;
+    """:func:`collect_demos`' transitions as a :mod:`dmfd_jax.data.demos` dataset (``demos.save`` writes it;
     ``TrainConfig.demos_path`` reads it back)."""
-    from .. import demos as demos_lib
+    from ..data import demos as demos_lib
 
     name = "probe" if "image" in env.obs_modes else "probe_state"
     return demos_lib.from_transitions(demos, env.horizon, {"env": name, "env_hash": demos_lib.env_hash(env),

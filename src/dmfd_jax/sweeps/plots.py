@@ -1,5 +1,5 @@
 """Every figure of the package: a training run's learning curve and diagnostics (from the run folder's
-eval.jsonl / train.jsonl that :class:`dmfd_jax.logging.Logger` writes), and a sweep's learning curves.
+eval.jsonl / train.jsonl that :class:`dmfd_jax.training.logging.Logger` writes), and a sweep's learning curves.
 
 Learning curves of a sweep as the paper's Fig. 3 draws them: p_hat(H) vs env steps, one line
 per method (the mean over seeds) with one standard deviation over seeds shaded, and the paper's

@@ -13,7 +13,7 @@ A checkpoint (``<dir>/<env_step>/``) is self-describing: it holds
 Saving is synchronous on purpose: the trainer donates the runner state to the next chunk, and an
 asynchronous save could still be reading those buffers.
 
-Sharded state (seeds split over a device mesh, :mod:`dmfd_jax.parallel`) is saved as one global
+Sharded state (seeds split over a device mesh, :mod:`dmfd_jax.training.parallel`) is saved as one global
 array per leaf (Orbax writes each device's shard), so a checkpoint does not depend on the device
 count that wrote it: :meth:`Checkpointer.restore` places it onto whatever sharding it is given.
 """

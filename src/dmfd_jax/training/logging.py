@@ -111,7 +111,7 @@ class Logger:
             self._bar = None
         if self._tb is not None:
             self._tb.flush()
-        from .plots import plot_diagnostics, plot_learning_curve
+        from ..sweeps.plots import plot_diagnostics, plot_learning_curve
 
         plot_learning_curve(self.run_dir)
         plot_diagnostics(self.run_dir)

@@ -19,8 +19,8 @@ from typing import Any
 
 import jax
 
-from . import env as env_lib
-from .agents.config import ALGOS, AgentConfig, check_agent_config, resolve_agent_config
+from .. import env as env_lib
+from ..agents.config import ALGOS, AgentConfig, check_agent_config, resolve_agent_config
 from .parallel import resolve_num_devices
 
 PROBE_ENVS = env_lib.TEST_ENVS
@@ -83,7 +83,7 @@ class TrainConfig:
     demo_copies: int = 1
     """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
-    """A dmfd_jax.demos dataset (<name>.npz + <name>.json, as experiments/experts.py writes) instead of
+    """A dmfd_jax.data.demos dataset (<name>.npz + <name>.json, as experiments/experts.py writes) instead of
     generating the demos."""
     buffer_capacity: int | None = None
     """Replay capacity in transitions (None: the preset's, else 2M state, 600k image as in the reference)."""

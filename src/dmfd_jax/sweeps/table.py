@@ -2,7 +2,7 @@
 25th percentile, median and 75th percentile of p_hat(H) pooled over seeds x evaluation episodes
 (the paper: 5 seeds x 20 episodes = 100 evaluations), with the paper's published numbers beside ours.
 
-An *evaluation record* is one trained seed's final evaluation (what :mod:`dmfd_jax.sweep` writes)::
+An *evaluation record* is one trained seed's final evaluation (what :mod:`dmfd_jax.sweeps.sweep` writes)::
 
     {"env": "straighten_rope", "obs_mode": "state", "method": "dmfd", "seed": 0, "phat": [0.91, ...]}
 
@@ -22,7 +22,7 @@ import os
 
 import numpy as np
 
-from .stats import describe
+from ..stats import describe
 
 # ------------------------------------------------------------------------------------------------
 # The paper's numbers. Source: DMfD paper, Table I ("End of training performance comparison",
@@ -248,7 +248,7 @@ def to_csv(rows: list[Row]) -> str:
 
 
 # ------------------------------------------------------------------------------------------------
-RESULTS_FILE = "results.json"  # what dmfd_jax.sweep writes into its output folder
+RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its output folder
 
 
 def evaluation_records(results: dict) -> list[dict]:

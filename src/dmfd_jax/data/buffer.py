@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .types import Transition
+from ..types import Transition
 
 
 @struct.dataclass

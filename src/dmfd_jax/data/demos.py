@@ -47,12 +47,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .archive import array_entries, read_npz, write_npz
-from .sim import Model
-from .stats import describe
-from .tasks.base import Demos, EnvParams, TaskEnv
-from .tasks.spec import digest, spec_hash
-from .types import Transition
+from ..archive import array_entries, read_npz, write_npz
+from ..sim import Model
+from ..stats import describe
+from ..tasks.base import Demos, EnvParams, TaskEnv
+from ..tasks.spec import digest, spec_hash
+from ..types import Transition
 
 FORMAT_VERSION = 1
 STATE_KEYS = ("particle_q", "particle_qd", "picker_q", "held")

@@ -5,7 +5,7 @@
     out.results["methods"]["dmfd"]["final"]["phat"]     # [seed][episode] p_hat(H) of the trained policies
 
 * A *method* is an algorithm preset (``dmfd_jax.agents.dmfd.ALGOS``), an ablation of DMfD or a panel
-  of them (:mod:`dmfd_jax.ablations`). Each one is ONE call of :func:`dmfd_jax.train.train` with
+  of them (:mod:`dmfd_jax.sweeps.ablations`). Each one is ONE call of :func:`dmfd_jax.train.train` with
   ``num_seeds`` seeds, i.e. one vmapped program; methods that resolve to the same configuration
   (``dmfd`` and ``entropy_on``, say) are trained once and reported under every name.
 * Demonstrations are generated once per setting and reused by every method that asks for the
@@ -24,7 +24,7 @@ The results JSON (``results.json``; no pickle)::
                         "final": {"env_steps", "phat": [seed][episode]}, "stats": {pooled},
                         "train_metrics": {last chunk, mean over seeds}, "wall_s"}}}
 
-:func:`dmfd_jax.table.evaluation_records` turns it into the table's input; :mod:`dmfd_jax.plots`
+:func:`dmfd_jax.sweeps.table.evaluation_records` turns it into the table's input; :mod:`dmfd_jax.sweeps.plots`
 draws the curves.
 """
 
@@ -40,14 +40,14 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from . import env as env_lib
-from . import train as train_lib
+from .. import env as env_lib
+from .. import train as train_lib
+from ..agents.dmfd import ALGOS, AgentConfig, make_agent
+from ..provenance import device_info
+from ..train import TrainConfig, config_to_dict, get_demos, make_env, num_chunks, repeat_demos, resolve_config
+from ..training.parallel import put_replicated, put_seeds
 from .ablations import ABLATIONS, PANELS, apply_ablation, expand
-from .agents.dmfd import ALGOS, AgentConfig, make_agent
-from .parallel import put_replicated, put_seeds
-from .provenance import device_info
 from .table import RESULTS_FILE, evaluation_records, pooled_stats, setting_label
-from .train import TrainConfig, config_to_dict, get_demos, make_env, num_chunks, repeat_demos, resolve_config
 
 FORMAT = "dmfd_jax.sweep/1"
 FINAL_EVAL_SEED = 100  # final evaluation keys: split(PRNGKey(this + seed), num_seeds); 100: the reference's first
@@ -313,7 +313,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
         placed = put_replicated(params, mesh)
         ckpt = None
         if s.out_dir:  # real checkpoints: a sweep run again with the same settings resumes (train() checks)
-            from .checkpoint import Checkpointer
+            from ..training.checkpoint import Checkpointer
 
             ckpt = Checkpointer(os.path.join(c.run_dir, "checkpoints"), max_to_keep=c.keep_checkpoints)
         recorder = _Curve(
@@ -327,7 +327,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
             f"({c.obs_mode})")
         logger = None
         if s.out_dir:
-            from .logging import Logger
+            from ..training.logging import Logger
 
             logger = Logger(c.run_dir, progress=s.progress, tensorboard=False, console=False)
         try:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from .train import TrainConfig
+from ..train import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
