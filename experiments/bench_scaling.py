@@ -65,8 +65,9 @@ def measure(a, n: int, env, params, demos) -> dict:
     import jax
 
     from dmfd_jax.agents import AgentConfig
-    from dmfd_jax.train import TrainConfig, jitted_train, resolve_config, seed_keys, train_mesh
+    from dmfd_jax.training.config import TrainConfig, resolve_config
     from dmfd_jax.training.parallel import put_replicated, put_seeds
+    from dmfd_jax.training.trainer import jitted_train, seed_keys, train_mesh
 
     seeds = a.num_seeds if a.num_seeds is not None else n * a.seeds_per_device
     cfg = resolve_config(TrainConfig(
@@ -107,7 +108,8 @@ def main(argv=None) -> list[dict]:
 
     from dmfd_jax.agents import AgentConfig
     from dmfd_jax.provenance import device_name
-    from dmfd_jax.train import PROBE_ENVS, TrainConfig, get_demos, make_env, resolve_config
+    from dmfd_jax.training.config import PROBE_ENVS, TrainConfig, resolve_config
+    from dmfd_jax.training.inputs import get_demos, make_env
 
     visible = len(jax.devices())
     counts = a.device_counts or list(range(1, visible + 1))

@@ -20,7 +20,9 @@ import jax
 import numpy as np
 
 from dmfd_jax.agents import AgentConfig
-from dmfd_jax.train import TrainConfig, get_demos, jitted_train, make_env, resolve_config, seed_keys
+from dmfd_jax.training.config import TrainConfig, resolve_config
+from dmfd_jax.training.inputs import get_demos, make_env
+from dmfd_jax.training.trainer import jitted_train, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)

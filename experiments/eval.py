@@ -39,9 +39,12 @@ class EvalArgs:
 
 def main(args: EvalArgs) -> dict:
     from dmfd_jax.agents.dmfd import make_agent
+    from dmfd_jax.stats import describe as episode_stats
     from dmfd_jax.sweeps.plots import plot_learning_curve
-    from dmfd_jax.train import config_from_dict, episode_stats, evaluate_policy, make_env
     from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError
+    from dmfd_jax.training.config import config_from_dict
+    from dmfd_jax.training.inputs import make_env
+    from dmfd_jax.training.trainer import evaluate_policy
 
     try:
         if args.episodes <= 0 or not args.eval_seeds:

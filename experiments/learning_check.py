@@ -31,7 +31,8 @@ def baselines(env_name: str, episodes: int) -> dict:
     import jax
 
     from dmfd_jax.data import demos
-    from dmfd_jax.train import evaluate_policy, make_env
+    from dmfd_jax.training.inputs import make_env
+    from dmfd_jax.training.trainer import evaluate_policy
 
     env, params = make_env(env_name, episodes, "state")
     rand = evaluate_policy(env, params, lambda o, k: jax.random.uniform(k, (episodes, env.action_dim), minval=-1,
@@ -42,7 +43,7 @@ def baselines(env_name: str, episodes: int) -> dict:
 
 def eval_episodes(env_name: str) -> int:
     """Evaluation episodes per seed of the default budget's run (random and expert use as many)."""
-    from dmfd_jax.train import TrainConfig, resolve_config
+    from dmfd_jax.training.config import TrainConfig, resolve_config
 
     return resolve_config(TrainConfig(env=env_name)).eval_episodes
 

@@ -20,7 +20,8 @@ import jax
 import numpy as np
 
 from dmfd_jax.agents.dmfd import make_agent
-from dmfd_jax.train import TrainConfig, config_to_dict, get_demos, make_env, resolve_config
+from dmfd_jax.training.config import TrainConfig, config_to_dict, resolve_config
+from dmfd_jax.training.inputs import get_demos, make_env
 
 
 def main(config: TrainConfig) -> dict:
@@ -33,10 +34,10 @@ def main(config: TrainConfig) -> dict:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
 
-    from dmfd_jax.train import check_resume, train
     from dmfd_jax.training import checkpoint as ckpt_lib
     from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError
     from dmfd_jax.training.logging import Logger
+    from dmfd_jax.training.loop import check_resume, train
 
     # Checks first: a failed start leaves the run folder as it was (nothing above wrote to it).
     ckpt_dir = os.path.join(config.run_dir, "checkpoints")

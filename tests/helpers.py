@@ -11,7 +11,7 @@ import jax
 
 from dmfd_jax.agents import AgentConfig
 from dmfd_jax.tasks.probe import collect_demos, make_probe, rsi_bank_from_demos
-from dmfd_jax.train import TrainConfig, resolve_config
+from dmfd_jax.training.config import TrainConfig, resolve_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -21,9 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from helpers import probe_setup, small_config  # noqa: E402  (the same small probe settings)
 
-from dmfd_jax.train import eval_keys, make_env, make_train, num_chunks, seed_keys, train, train_mesh  # noqa: E402
 from dmfd_jax.training import parallel  # noqa: E402
 from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError  # noqa: E402
+from dmfd_jax.training.config import num_chunks  # noqa: E402
+from dmfd_jax.training.inputs import make_env  # noqa: E402
+from dmfd_jax.training.loop import train  # noqa: E402
+from dmfd_jax.training.trainer import eval_keys, make_train, seed_keys, train_mesh  # noqa: E402
 
 SEEDS = 4
 

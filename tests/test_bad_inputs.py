@@ -70,7 +70,7 @@ def test_cli_refuses_a_bad_dataset_before_creating_the_run_folder(rope, tmp_path
 
     main = load_script("train").main
 
-    from dmfd_jax.train import TrainConfig
+    from dmfd_jax.training.config import TrainConfig
 
     run = tmp_path / "run"
     cfg = TrainConfig(env="straighten_rope", horizon=5, demos_path=str(npz), run_dir=str(run), num_envs=2,
@@ -99,7 +99,8 @@ def test_probe_dataset_of_different_lengths(tmp_path):
 
 def test_probe_dataset_round_trip_and_env_check(tmp_path):
     from dmfd_jax.tasks.probe import collect_demos, dataset, make_probe
-    from dmfd_jax.train import TrainConfig, get_demos, resolve_config
+    from dmfd_jax.training.config import TrainConfig, resolve_config
+    from dmfd_jax.training.inputs import get_demos
 
     env, params = make_probe(4, "state")
     d = jax.device_get(collect_demos(env, params, jax.random.PRNGKey(0), 8))
@@ -116,14 +117,14 @@ def test_probe_dataset_round_trip_and_env_check(tmp_path):
 
 # -- point 5: messages ------------------------------------------------------------------------------
 def test_num_seeds_zero_names_the_argument():
-    from dmfd_jax.train import TrainConfig, resolve_config
+    from dmfd_jax.training.config import TrainConfig, resolve_config
 
     with pytest.raises(ValueError, match="num_seeds must be > 0, got 0"):
         resolve_config(TrainConfig(env="probe", num_seeds=0))
 
 
 def test_probe_horizon_zero_names_the_argument():
-    from dmfd_jax.train import make_env
+    from dmfd_jax.training.inputs import make_env
 
     with pytest.raises(ValueError, match="horizon must be >= 1, got 0"):
         make_env("probe", 2, "state", horizon=0)

@@ -15,7 +15,8 @@ from dmfd_jax.agents import ALGOS, BASELINES, PRESETS, AgentConfig, losses, make
 from dmfd_jax.data.buffer import Transition
 from dmfd_jax.env import Observation
 from dmfd_jax.tasks.probe import collect_demos, make_probe, rsi_bank_from_demos
-from dmfd_jax.train import TrainConfig, make_train, resolve_config
+from dmfd_jax.training.config import TrainConfig, resolve_config
+from dmfd_jax.training.trainer import make_train
 
 
 # ------------------------------------------------------------------------------------------------

@@ -15,8 +15,9 @@ from helpers import probe_setup
 from dmfd_jax.agents import AgentConfig, losses
 from dmfd_jax.agents.networks import OBS_NORM_MIN_STD, Actor, set_state_norm
 from dmfd_jax.env import Observation
-from dmfd_jax.train import TrainConfig, resolve_config, train
+from dmfd_jax.training.config import TrainConfig, resolve_config
 from dmfd_jax.training.logging import Logger
+from dmfd_jax.training.loop import train
 
 
 def test_ess_equal_and_dominant_weights():

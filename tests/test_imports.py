@@ -59,7 +59,8 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_walk_sees_the_package():
     graph = import_graph()
-    assert {"dmfd_jax.types", "dmfd_jax.env", "dmfd_jax.tasks", "dmfd_jax.train"} <= set(graph)
+    assert {"dmfd_jax.types", "dmfd_jax.env", "dmfd_jax.tasks", "dmfd_jax.training.trainer",
+            "dmfd_jax.training.loop"} <= set(graph)
     assert "dmfd_jax.tasks" in graph["dmfd_jax.env"]  # the registry imports the tasks (a lazy import counts)
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
 

@@ -13,7 +13,10 @@ import jax
 import numpy as np
 import pytest
 
-from dmfd_jax.train import TrainConfig, get_demos, make_env, make_train, resolve_config, train
+from dmfd_jax.training.config import TrainConfig, resolve_config
+from dmfd_jax.training.inputs import get_demos, make_env
+from dmfd_jax.training.loop import train
+from dmfd_jax.training.trainer import make_train
 
 SEED = 1
 MIN_P_HAT = 0.5  # far above random actions and the first expert's imitators (0), below the expert

@@ -288,8 +288,9 @@ def image_run(tmp_path_factory):
     import jax
 
     from dmfd_jax.agents.dmfd import make_agent
-    from dmfd_jax.train import TrainConfig, config_to_dict, make_env, resolve_config
     from dmfd_jax.training.checkpoint import Checkpointer
+    from dmfd_jax.training.config import TrainConfig, config_to_dict, resolve_config
+    from dmfd_jax.training.inputs import make_env
 
     run = tmp_path_factory.mktemp("run")
     c = resolve_config(TrainConfig(env="cloth_fold_diag", obs_mode="image", algo="bc", budget="cpu",

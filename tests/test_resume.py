@@ -25,7 +25,8 @@ SCRIPT = r'''
 import os, signal, sys
 import importlib.util
 import jax, numpy as np, tyro
-import dmfd_jax.train as T
+import dmfd_jax.training.loop as T
+from dmfd_jax.training.config import TrainConfig
 from dmfd_jax.training import checkpoint as C
 kill_at = int(os.environ.get("KILL_AT", "-1"))
 real_manifest = C.Checkpointer._write_manifest
@@ -44,7 +45,7 @@ spec = importlib.util.spec_from_file_location("exp_train", os.path.join(sys.argv
 script = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(script)
 main = script.main
-main(tyro.cli(T.TrainConfig, args=sys.argv[3:]))
+main(tyro.cli(TrainConfig, args=sys.argv[3:]))
 '''
 
 
@@ -93,7 +94,7 @@ def test_corrupt_last_checkpoint_changes_nothing_and_names_the_valid_one(uninter
 
     main = load_script("train").main
 
-    from dmfd_jax.train import TrainConfig
+    from dmfd_jax.training.config import TrainConfig
 
     run = tmp_path / "a"
     shutil.copytree(uninterrupted / "a", run)

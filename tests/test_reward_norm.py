@@ -7,7 +7,7 @@ import pytest
 
 from dmfd_jax.data.buffer import Transition
 from dmfd_jax.env import Observation
-from dmfd_jax.train import normalize_rewards
+from dmfd_jax.training.inputs import normalize_rewards
 
 
 class _Params:

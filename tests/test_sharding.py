@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmfd_jax.train import TrainConfig, max_traces
+from dmfd_jax.training.config import TrainConfig
 from dmfd_jax.training.parallel import resolve_num_devices
+from dmfd_jax.training.trainer import max_traces
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEVICES = 4

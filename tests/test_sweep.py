@@ -27,7 +27,8 @@ from helpers import load_script
 from dmfd_jax.agents.dmfd import ALGOS
 from dmfd_jax.sweeps import ablations, table
 from dmfd_jax.sweeps.sweep import SweepConfig, method_config, methods, parse_overrides, plan
-from dmfd_jax.train import make_env, make_train
+from dmfd_jax.training.inputs import make_env
+from dmfd_jax.training.trainer import make_train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "tests", "fixtures", "sweep_records.json")

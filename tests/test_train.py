@@ -18,8 +18,10 @@ from helpers import load_script, probe_setup, small_config
 
 from dmfd_jax.agents import AgentConfig
 from dmfd_jax.tasks.probe import make_probe
-from dmfd_jax.train import TrainConfig, evaluate_policy, jitted_train, make_train, resolve_config, rsi_mask, train
 from dmfd_jax.training.checkpoint import Checkpointer, CheckpointError
+from dmfd_jax.training.config import TrainConfig, resolve_config
+from dmfd_jax.training.loop import train
+from dmfd_jax.training.trainer import evaluate_policy, jitted_train, make_train, rsi_mask
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -245,7 +247,7 @@ def test_critic_inputs_ablation(inputs):
 
 
 def test_demo_copies():
-    from dmfd_jax.train import get_demos, repeat_demos
+    from dmfd_jax.training.inputs import get_demos, repeat_demos
 
     c = small_config(demo_episodes=4, demo_copies=3)
     env, params = make_probe(c.num_envs, "state")

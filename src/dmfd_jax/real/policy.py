@@ -34,8 +34,9 @@ def load_policy(run_dir: str, num_envs: int = 1, step: int | None = None, horizo
     """The checkpoint's policy and an env of its task. ValueError (one line) if there is none,
     or it is a state policy where ``need_image`` (a camera can give only images)."""
     from ..agents.dmfd import make_agent
-    from ..train import config_from_dict, make_env
     from ..training.checkpoint import Checkpointer, CheckpointError
+    from ..training.config import config_from_dict
+    from ..training.inputs import make_env
 
     ckpt_dir = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(ckpt_dir):

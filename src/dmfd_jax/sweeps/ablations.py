@@ -1,6 +1,6 @@
 """The paper's ablations (Fig. 4) as named configurations of DMfD, run by the same sweep machinery.
 
-An ablation is DMfD with a few fields of :class:`~dmfd_jax.train.TrainConfig` and
+An ablation is DMfD with a few fields of :class:`~dmfd_jax.training.config.TrainConfig` and
 :class:`~dmfd_jax.agents.dmfd.AgentConfig` replaced. Names are what ``--methods`` accepts next to
 the algorithm names; a *panel* name (one sub-figure of Fig. 4) stands for all of its variants:
 
@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from ..train import TrainConfig
+from ..training.config import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)

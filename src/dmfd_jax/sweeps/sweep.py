@@ -5,7 +5,7 @@
     out.results["methods"]["dmfd"]["final"]["phat"]     # [seed][episode] p_hat(H) of the trained policies
 
 * A *method* is an algorithm preset (``dmfd_jax.agents.dmfd.ALGOS``), an ablation of DMfD or a panel
-  of them (:mod:`dmfd_jax.sweeps.ablations`). Each one is ONE call of :func:`dmfd_jax.train.train` with
+  of them (:mod:`dmfd_jax.sweeps.ablations`). Each one is ONE call of :func:`dmfd_jax.training.loop.train` with
   ``num_seeds`` seeds, i.e. one vmapped program; methods that resolve to the same configuration
   (``dmfd`` and ``entropy_on``, say) are trained once and reported under every name.
 * Demonstrations are generated once per setting and reused by every method that asks for the
@@ -41,10 +41,12 @@ import jax
 import numpy as np
 
 from .. import env as env_lib
-from .. import train as train_lib
 from ..agents.dmfd import ALGOS, AgentConfig, make_agent
 from ..provenance import device_info
-from ..train import TrainConfig, config_to_dict, get_demos, make_env, num_chunks, repeat_demos, resolve_config
+from ..training import loop as loop_lib
+from ..training import trainer as trainer_lib
+from ..training.config import TrainConfig, config_to_dict, num_chunks, resolve_config
+from ..training.inputs import get_demos, make_env, repeat_demos
 from ..training.parallel import put_replicated, put_seeds
 from .ablations import ABLATIONS, PANELS, apply_ablation, expand
 from .table import RESULTS_FILE, evaluation_records, pooled_stats, setting_label
@@ -63,7 +65,7 @@ class SweepConfig:
     """Methods x seeds on one environment setting (fields left ``None`` take the budget's value)."""
 
     env: str = "probe"
-    """Environment name (as train.make_env: the tasks of envs/, or 'probe' / 'probe_state')."""
+    """Environment name (as training.inputs.make_env: the tasks of envs/, or 'probe' / 'probe_state')."""
     obs_mode: str = "state"
     """'state' or 'image'."""
     methods: tuple[str, ...] = ("dmfd",)
@@ -236,7 +238,7 @@ def _phat_lists(ev) -> list[list[float]]:
 def curve_keys(seed: int, step: int, num_seeds: int):
     """The curve's evaluation keys at ``step``: the same for every method (the trainer's key stream,
     indexed by env step instead of chunk)."""
-    return train_lib.eval_key_split(seed, step, num_seeds)
+    return trainer_lib.eval_key_split(seed, step, num_seeds)
 
 
 def final_keys(seed: int, num_seeds: int):
@@ -308,7 +310,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
 
         # the trainer's own evaluation programs on the sweep's keys; inputs placed as train() places them
         # (a differently placed argument would compile the program a second time)
-        trainer = train_lib.jitted_train(c, env, curve_env)
+        trainer = trainer_lib.jitted_train(c, env, curve_env)
         curve_v, final_v, mesh = trainer.evaluate, trainer.evaluator(final_env), trainer.mesh
         placed = put_replicated(params, mesh)
         ckpt = None
@@ -331,8 +333,8 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
 
             logger = Logger(c.run_dir, progress=s.progress, tensorboard=False, console=False)
         try:
-            out = train_lib.train(c, env, params, demos, eval_env=curve_env, logger=logger, checkpointer=ckpt,
-                                  trainer=trainer, on_eval=recorder.on_eval)
+            out = loop_lib.train(c, env, params, demos, eval_env=curve_env, logger=logger, checkpointer=ckpt,
+                                 trainer=trainer, on_eval=recorder.on_eval)
             if recorder.final is None:  # finished before (resumed at the end): evaluate the restored policies
                 recorder.final = {"env_steps": recorder.total_steps, "phat": recorder.final_eval(out.runner)}
         finally:

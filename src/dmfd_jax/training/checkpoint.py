@@ -2,7 +2,7 @@
 
 A checkpoint (``<dir>/<env_step>/``) is self-describing: it holds
 
-* ``state``: the whole vmapped :class:`~dmfd_jax.train.RunnerState` (agent, optimisers, replay
+* ``state``: the whole vmapped :class:`~dmfd_jax.training.trainer.RunnerState` (agent, optimisers, replay
   buffer, env state, keys), so a resumed run continues bit for bit;
 * ``policy``: the actor parameters alone (small; what ``experiments/eval.py`` reads);
 * ``config``: the training config as JSON;

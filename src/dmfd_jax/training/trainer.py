@@ -1,5 +1,6 @@
-"""DMfD trainer: PureJaxRL's shape (everything on device, vmapped over seeds) with Brax's outer loop
-(log, evaluate and checkpoint between jitted chunks).
+"""DMfD trainer: PureJaxRL's shape (everything on device, vmapped over seeds), the pure and jitted part
+of training; the outer loop (Brax's: log, evaluate and checkpoint between jitted chunks) is
+:mod:`dmfd_jax.training.loop`.
 
     train = make_train(config, env, params, demos)          # pure functions, nothing compiled yet
     runner = jax.jit(jax.vmap(train.init, (0, None, None)))(seed_keys, params, demos)
@@ -11,8 +12,9 @@ Env params and demos are explicit arguments (not closures), so large arrays (RSI
 images) are never baked into the compiled program as constants; ``in_axes=None`` shares them across
 seeds. :func:`jitted_train` returns a :class:`Trainer` that owns those programs, jitted once, with the
 seed axis split over ``num_devices`` devices (:mod:`dmfd_jax.training.parallel`: each device runs the vmap above
-on its seeds); :func:`train` is the outer Python loop over them, with ``progress_fn`` / ``on_eval``
-callbacks. The configuration and its resolution are :mod:`dmfd_jax.training.config` (re-exported here).
+on its seeds); :func:`dmfd_jax.training.loop.train` is the outer Python loop over them, with ``progress_fn`` /
+``on_eval`` callbacks. The configuration and its resolution are :mod:`dmfd_jax.training.config`; the env and
+the demos a run is fed, :mod:`dmfd_jax.training.inputs`.
 
 One *iteration* = every one of ``num_envs`` envs takes one step (the transitions go to the buffer,
 finished envs are reset, with RSI where a Bernoulli(rsi_prob) draw says so), then
@@ -25,37 +27,19 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
-from . import env as env_lib
-from .agents import losses
-from .agents.dmfd import ALGOS, AgentState, agent_augments, make_agent
-from .data.buffer import BufferState, make_buffer
-from .stats import describe as episode_stats  # noqa: F401  (re-exported: experiments/eval.py)
-from .training.config import (  # noqa: F401  (re-exported: the config's names were train's before config.py)
-    CPU_BUDGET,
-    CPU_BUDGET_PER_ENV,
-    CPU_LEARNING,
-    PROBE_ENVS,
-    RESUMABLE_FIELDS,
-    TrainConfig,
-    apply_budget,
-    budget_values,
-    check_config,
-    config_from_dict,
-    config_to_dict,
-    num_chunks,
-    resolve_budget,
-    resolve_config,
-)
-from .training.parallel import put_replicated, put_seeds, resolve_num_devices, seed_mesh, seed_sharding, vmap_seeds
-from .types import Observation, TimeStep, Transition
+from ..agents import losses
+from ..agents.dmfd import ALGOS, AgentState, agent_augments, make_agent
+from ..data.buffer import BufferState, make_buffer
+from ..types import TimeStep, Transition
+from .config import RESUMABLE_FIELDS, TrainConfig, check_config, config_to_dict
+from .inputs import check_demos
+from .parallel import resolve_num_devices, seed_mesh, vmap_seeds
 
 
 # ------------------------------------------------------------------------------------------------
@@ -135,46 +119,6 @@ def evaluate_policy(env, params, policy, key) -> dict:
     return {"normalized_performance": ts.info["normalized_performance"], "return": ret}
 
 
-def check_demos(demos: Transition, env, source: str = "demos") -> None:
-    """A demo set against the env: every array's leading length against the others, shapes, dtypes
-    (images uint8) and values (actions in [-1, 1], finite observations and rewards). One-line
-    ValueError naming ``source`` (the file) and the array."""
-    if demos is None:
-        return
-    if (env.obs_mode == "image") != (demos.obs.image is not None):
-        raise ValueError(f"{source}: image observations {'missing' if env.obs_mode == 'image' else 'present'} "
-                         f"for obs_mode {env.obs_mode!r}")
-    fields = {"action": demos.action, "reward": demos.reward, "obs.state": demos.obs.state,
-              "next_obs.state": demos.next_obs.state, "terminated": demos.terminated, "truncated": demos.truncated,
-              "is_demo": demos.is_demo, "obs.image": demos.obs.image, "next_obs.image": demos.next_obs.image}
-    fields = {k: np.asarray(v) for k, v in fields.items() if v is not None}
-    n = fields["action"].shape[0] if fields["action"].ndim else -1
-    for k, v in fields.items():
-        if v.ndim == 0 or v.shape[0] != n:
-            raise ValueError(f"{source}: array {k} has {v.shape[0] if v.ndim else 'no'} rows, action has {n}: "
-                             "the arrays do not belong together")
-    want = {"action": (env.action_dim,), "obs.state": (env.state_dim,), "next_obs.state": (env.state_dim,),
-            "reward": (), "terminated": (), "truncated": ()}
-    if env.obs_mode == "image":
-        shape = getattr(env, "image_shape", None) or fields["obs.image"].shape[1:]
-        want.update({"obs.image": tuple(shape), "next_obs.image": tuple(shape)})
-    for k, shape in want.items():
-        if fields[k].shape[1:] != shape:
-            raise ValueError(f"{source}: array {k} has rows of shape {fields[k].shape[1:]}, the env needs {shape}")
-    for k in ("obs.image", "next_obs.image"):
-        if k in fields and fields[k].dtype != np.uint8:
-            raise ValueError(f"{source}: array {k} is {fields[k].dtype}, images must be uint8")
-    for k in ("action", "reward", "obs.state", "next_obs.state"):
-        if not np.issubdtype(fields[k].dtype, np.floating):
-            raise ValueError(f"{source}: array {k} is {fields[k].dtype}, expected floating point")
-        bad = int(np.sum(~np.isfinite(fields[k])))
-        if bad:
-            raise ValueError(f"{source}: array {k} holds {bad} non-finite values")
-    if fields["action"].size and float(np.max(np.abs(fields["action"]))) > 1.0:
-        raise ValueError(f"{source}: array action has values up to {float(np.max(np.abs(fields['action']))):.4g} "
-                         "in magnitude; actions must be in [-1, 1]")
-
-
 def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_env=None, check: bool = True
                ) -> Train:
     """Pure ``init`` / ``train_chunk`` / ``evaluate`` for one seed (vmap them over seeds).
@@ -217,7 +161,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         states = demo_rows.obs.state if demo_rows is not None else ts.obs.state
         agent_state = agent.init(k_agent, jax.tree.map(lambda x: x[:1], ts.obs), states)
         if c.agent.bc_pretrain_steps > 0:  # SAC-BC: the actor starts from a BC fit of the demos
-            from .agents.bc import bc_pretrain
+            from ..agents.bc import bc_pretrain
 
             agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
         if c.offline_updates > 0:  # AWAC's offline phase: the agent's own loss on the demo rows alone
@@ -330,13 +274,6 @@ def eval_keys(config: TrainConfig, chunk: int) -> jnp.ndarray:
     return eval_key_split(config.seed, chunk, config.num_seeds)
 
 
-class TrainResult(NamedTuple):
-    runner: RunnerState  # batched over seeds
-    history: list  # eval records
-    chunks_done: int
-    metrics: dict  # the last chunk's train metrics (mean over seeds)
-
-
 # The resumable fields but the demo ones shape no program: the number of demo episodes sets the shape of
 # the RSI bank in ``params``, so another count needs another trainer (it would retrace the chunk).
 _PROGRAM_FREE_FIELDS = tuple(f for f in RESUMABLE_FIELDS if f not in ("demo_episodes", "demos_path"))
@@ -344,8 +281,8 @@ _PROGRAM_FREE_FIELDS = tuple(f for f in RESUMABLE_FIELDS if f not in ("demo_epis
 
 class Trainer:
     """The compiled programs of one training configuration, owned by this object (nothing is memoised
-    at module level: build one trainer and hand it to every :func:`train` call that should share the
-    programs, e.g. a run and its resumption):
+    at module level: build one trainer and hand it to every :func:`~dmfd_jax.training.loop.train` call that
+    should share the programs, e.g. a run and its resumption):
 
     * ``init(seed_keys [S, 2], params, demos) -> runner [S, ...]``
     * ``train_chunk(runner, params) -> (runner, metrics [S])`` (donates ``runner``)
@@ -355,9 +292,9 @@ class Trainer:
     The seed axis is split over :attr:`mesh` (``config.num_devices``): each device runs the vmap on
     its ``S / num_devices`` seeds (:func:`dmfd_jax.training.parallel.vmap_seeds`), and every output stays split
     that way. Host arrays and uncommitted device arrays are moved by jit; arrays committed to other
-    devices are jit's "incompatible devices" error, so :func:`train` places everything once up front
-    (:func:`dmfd_jax.training.parallel.put_seeds`, :func:`~dmfd_jax.training.parallel.put_replicated`). ``train_chunk``
-    carries a retrace guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it
+    devices are jit's "incompatible devices" error, so :func:`~dmfd_jax.training.loop.train` places everything
+    once up front (:func:`dmfd_jax.training.parallel.put_seeds`, :func:`~dmfd_jax.training.parallel.put_replicated`).
+    ``train_chunk`` carries a retrace guard (:func:`max_traces`, n=1): a second trace of the same program is a bug (it
     would recompile the whole chunk; another demo count, hence RSI-bank shape, needs another trainer)."""
 
     def __init__(self, config: TrainConfig, env, eval_env=None):
@@ -414,217 +351,3 @@ def max_traces(fn, n: int = 1):
         return fn(*args, **kwargs)
 
     return guarded
-
-
-def _host_scalars(tree) -> dict:
-    """Mean over seeds of every metric; per-seed values kept for p_hat."""
-    out = {}
-    for k, v in jax.device_get(tree).items():
-        v = np.asarray(v)
-        out[k] = float(v.mean())
-    return out
-
-
-def _shape_of(x) -> jax.ShapeDtypeStruct:
-    return jax.ShapeDtypeStruct(np.shape(x), x.dtype)
-
-
-def _check_resume_devices(saved_cfg: dict, directory: str, c: TrainConfig) -> None:
-    """One-line CheckpointError when the checkpoint split the seeds over another device count
-    (see RESUMABLE_FIELDS: the split changes per-seed results in the last bits)."""
-    from .training.checkpoint import CheckpointError
-
-    saved = saved_cfg.get("num_devices") or 1  # saved before sharding existed: one device
-    if saved != c.num_devices:
-        raise CheckpointError(f"checkpoint in {directory} split the {c.num_seeds} seeds over {saved} "
-                              f"device(s), this run over {c.num_devices}: a resume keeps the split (it changes "
-                              f"results in the last bits); set num_devices={saved}, or use another run_dir or "
-                              "--no-resume")
-
-
-def check_resume(config: TrainConfig, directory: str):
-    """What a run of ``config`` would resume from in the checkpoint folder ``directory``, checked
-    before anything is written (:func:`dmfd_jax.training.checkpoint.plan_resume`: the newest complete
-    checkpoint verifies and matches the config and device count); one-line CheckpointError
-    otherwise. ``config.resume`` off: nothing to check."""
-    from .training.checkpoint import ResumePlan, plan_resume, read_saved_config
-
-    if not config.resume:
-        return ResumePlan(None, [], [])
-    c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
-    plan = plan_resume(directory, config_to_dict(c), ignore=RESUMABLE_FIELDS + ("num_devices",))
-    if plan.step is not None:
-        import os
-
-        _check_resume_devices(read_saved_config(os.path.join(directory, str(plan.step))), directory, c)
-    return plan
-
-
-def _crossed(prev_steps: int, steps: int, every: int) -> bool:
-    return every > 0 and steps // every > prev_steps // every
-
-
-def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_env=None, logger=None,
-          checkpointer=None, stop_after_chunks: int | None = None, trainer: Trainer | None = None,
-          progress_fn=None, on_eval=None) -> TrainResult:
-    """The outer loop: init (or resume), then chunks; between chunks log, evaluate and checkpoint.
-
-    * ``trainer``: the compiled programs to use (:func:`jitted_train`; None: new ones). Runs that hand
-      the same trainer share its programs (a run and its resumption in one process compile once).
-    * ``progress_fn(env_steps, metrics)`` after every chunk, with its train metrics (mean over seeds).
-    * ``on_eval(env_steps, runner) -> dict | None`` replaces the built-in evaluation at the evaluation
-      points (every ``eval_every`` env steps and after the last chunk): the dict it returns, if any, is
-      logged and goes to the history. The built-in one runs ``eval_env`` from ``eval_keys(config, chunk)``.
-    * ``stop_after_chunks`` stops early (as an interruption would; used by the resume test)."""
-    # the device count actually used goes into the checkpoints' config (a resume must keep it)
-    c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
-    demos_arg = demos if c.use_demos else None
-    make_train(c, env, params, demos_arg, eval_env)  # checks (cheap, before anything compiles)
-    if trainer is None:
-        trainer = jitted_train(c, env, eval_env)
-    elif not trainer.serves(c, env, eval_env):
-        raise ValueError("train(): the trainer was built for another configuration, env or eval env")
-    init_v, chunk_v, eval_v = trainer.init, trainer.train_chunk, trainer.evaluate
-    mesh = trainer.mesh
-    # Params placed once on the mesh: a host (or device-0) array would otherwise be copied to every
-    # device at each chunk. Seed keys are split like the runner state they seed. Demos only feed
-    # init: copied to the devices for that call alone (they can be GBs of images; the buffers keep them).
-    params = put_replicated(params, mesh)
-    keys = put_seeds(seed_keys(c), mesh)
-    total_chunks = num_chunks(c)
-    start_chunk = 0
-    runner = None
-    if checkpointer is not None and c.resume and checkpointer.latest_step() is not None:
-        _check_resume_devices(checkpointer.read_config(), checkpointer.directory, c)
-        target = jax.eval_shape(init_v, keys, params, jax.tree.map(_shape_of, demos_arg))
-        runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c), sharding=seed_sharding(mesh),
-                                                       ignore=RESUMABLE_FIELDS + ("num_devices",))
-        start_chunk = step // c.chunk_env_steps
-        if logger is not None:
-            logger.message(f"resumed from checkpoint at env step {step} ({checkpointer.directory})")
-    if runner is None:
-        runner = init_v(keys, params, put_replicated(demos_arg, mesh))
-    if logger is not None and mesh.size > 1:
-        logger.message(f"{c.num_seeds} seeds split over {mesh.size} devices ({c.num_seeds // mesh.size} per device)")
-    history: list = []
-    if logger is not None:
-        logger.start(total=total_chunks * c.chunk_env_steps, initial=start_chunk * c.chunk_env_steps)
-    t_last = time.perf_counter()
-    chunks_done = start_chunk
-    m: dict = {}
-    for chunk in range(start_chunk, total_chunks):
-        if stop_after_chunks is not None and chunks_done - start_chunk >= stop_after_chunks:
-            break
-        runner, metrics = chunk_v(runner, params)
-        chunks_done = chunk + 1
-        steps = chunks_done * c.chunk_env_steps
-        prev = steps - c.chunk_env_steps
-        m = _host_scalars(metrics)  # blocks until the chunk is done
-        dt = time.perf_counter() - t_last
-        t_last = time.perf_counter()
-        m["env_steps_per_s"] = c.chunk_env_steps * c.num_seeds / dt
-        m["updates_per_s"] = c.chunk_env_steps * c.updates_per_step * c.num_seeds / dt
-        last = chunks_done == total_chunks
-        if _crossed(prev, steps, c.eval_every) or last:
-            if on_eval is None:
-                ev = jax.device_get(eval_v(runner, put_seeds(eval_keys(c, chunk), mesh), params))
-                phat = np.asarray(ev["normalized_performance"])  # [seeds, episodes]
-                rec = {"env_steps": steps, **{f"eval_{k}": v for k, v in episode_stats(phat).items()},
-                       "eval_return": float(np.mean(ev["return"])),
-                       "eval_seed_means": [float(x) for x in phat.mean(axis=1)]}
-            else:
-                rec = on_eval(steps, runner)
-            if rec is not None:
-                history.append(rec)
-                if logger is not None:
-                    logger.log(steps, rec, kind="eval")
-        if logger is not None:
-            logger.log(steps, m, kind="train")
-            logger.advance(c.chunk_env_steps, m)
-        if progress_fn is not None:
-            progress_fn(steps, m)
-        if checkpointer is not None and (_crossed(prev, steps, c.checkpoint_every) or last):
-            checkpointer.save(steps, runner, config_to_dict(c), policy=runner.agent.actor_params)
-    if logger is not None:
-        logger.finish()
-    return TrainResult(runner=runner, history=history, chunks_done=chunks_done, metrics=m)
-
-
-# ------------------------------------------------------------------------------------------------
-def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None):
-    """``(env, params)`` by name: :func:`dmfd_jax.env.make` (the tasks and the probe test envs) with
-    its error cut to one line."""
-    try:
-        return env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon)
-    except ValueError as err:
-        msg = str(err).splitlines()[0] if str(err) else repr(err)
-        raise ValueError(msg) from err
-
-
-def get_demos(config: TrainConfig, env, params, key=None):
-    """``(demos, params)``: demo transitions for the buffer, and ``params`` with the RSI references.
-
-    * probe envs: a :mod:`dmfd_jax.data.demos` dataset (:func:`dmfd_jax.tasks.probe.dataset`) loaded from
-      ``config.demos_path`` or ``demo_episodes`` generated with ``env.expert_action``; the RSI bank is
-      rebuilt from them.
-    * the real tasks: a :mod:`dmfd_jax.data.demos` dataset loaded from ``config.demos_path`` (checked
-      against the env) or generated with the task's expert; ``demos.with_demos`` adds RSI/IR.
-    ``(None, params)`` when the preset uses no demos."""
-    if not config.use_demos:
-        return None, params
-    key = jax.random.PRNGKey(config.seed + 104729) if key is None else key
-    from .data import demos as demos_lib
-
-    if config.env in PROBE_ENVS:
-        from .tasks.probe import collect_demos, rsi_bank_from_demos
-
-        if config.demos_path:
-            demos = transitions_from_dataset(demos_lib.load(config.demos_path, env=env))
-        else:
-            demo_env = dataclasses.replace(env, num_envs=min(max(config.demo_episodes, 1), 256))
-            demos = jax.device_get(collect_demos(demo_env, params, key, max(config.demo_episodes, 1)))
-        check_demos(demos, env, config.demos_path or "generated demos")
-        return repeat_demos(demos, config.demo_copies), rsi_bank_from_demos(env, demos)
-    if config.demos_path:
-        data = demos_lib.load(config.demos_path, env=env)
-    else:
-        data = demos_lib.generate(env, params, key, max(config.demo_episodes, 1), noise=config.demo_noise,
-                                  noise_holding=config.demo_noise_holding)
-    demos = transitions_from_dataset(data)
-    check_demos(demos, env, config.demos_path or "generated demos")
-    params = demos_lib.with_demos(params, data, env=env)
-    if config.reward_norm:
-        demos, params = normalize_rewards(demos, params)
-    return repeat_demos(demos, config.demo_copies), params
-
-
-def normalize_rewards(demos: Transition, params):
-    """Demo rewards and the env's reward scale divided by the demos' mean |reward| (see
-    ``TrainConfig.reward_norm``): every reward the agent sees, offline and online, on one O(1) scale."""
-    scale = float(np.mean(np.abs(np.asarray(demos.reward, np.float64))))
-    if not np.isfinite(scale) or scale <= 0:
-        raise ValueError(f"reward_norm: the demos' mean |reward| is {scale}; nothing to normalise by")
-    return (demos.replace(reward=(np.asarray(demos.reward) / scale).astype(np.float32)),
-            params.replace(reward_scale=params.reward_scale / scale))
-
-
-def repeat_demos(demos: Transition, copies: int) -> Transition:
-    """The demo rows ``copies`` times over (whole set after whole set, so a FIFO overwrites the copies of
-    the oldest rows first, as it would the rows themselves). RSI still draws from the distinct episodes."""
-    if copies == 1:
-        return demos
-    if copies < 1:
-        raise ValueError(f"demo_copies must be >= 1, got {copies}")
-    return jax.tree.map(lambda x: np.concatenate([np.asarray(x)] * copies, axis=0), demos)
-
-
-def transitions_from_dataset(data) -> Transition:
-    """Flat buffer rows [J T, ...] from a :class:`dmfd_jax.data.demos.Dataset` (episode order)."""
-    t = data.transitions()
-    n = t["action"].shape[0]
-    terminated = t["terminated"].astype(bool)
-    return Transition(obs=Observation(state=t["obs"], image=t.get("image")), action=t["action"].astype(np.float32),
-                      reward=t["reward"].astype(np.float32),
-                      next_obs=Observation(state=t["next_obs"], image=t.get("next_image")),
-                      terminated=terminated, truncated=t["done"].astype(bool) & ~terminated,
-                      is_demo=np.ones(n, bool))
