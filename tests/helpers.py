@@ -1,17 +1,23 @@
 """Helpers shared by the tests (not a test module: tests import this, never each other): the small
-probe-env training settings, and the experiments/ scripts loaded as modules without touching sys.path."""
+probe-env training settings, short probe trainings of any ALGO, a random image batch, and the
+experiments/ scripts loaded as modules without touching sys.path."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 from dmfd_jax.agents import AgentConfig
+from dmfd_jax.data.buffer import Transition
+from dmfd_jax.env import Observation
 from dmfd_jax.tasks.probe import collect_demos, make_probe, rsi_bank_from_demos
 from dmfd_jax.training.config import TrainConfig, resolve_config
+from dmfd_jax.training.trainer import make_train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,3 +49,50 @@ def load_script(name: str):
     sys.modules[mod_name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def image_batch(b=8, size=16, seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 6)
+    img = lambda kk: jax.random.randint(kk, (b, size, size, 3), 0, 256).astype(jnp.uint8)  # noqa: E731
+    o = Observation(state=jax.random.normal(k[0], (b, 5)), image=img(k[1]))
+    o2 = Observation(state=jax.random.normal(k[2], (b, 5)), image=img(k[3]))
+    return Transition(obs=o, action=jax.random.uniform(k[4], (b, 2), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[5], (b,)), next_obs=o2, terminated=jnp.zeros(b, bool),
+                      truncated=jnp.zeros(b, bool), is_demo=jnp.zeros(b, bool))
+
+
+def probe_train_setup(algo, obs_mode="state", after=None, env_steps=1000, **agent_kw):
+    """``agent_kw`` go in before the preset (it fills only fields left at their defaults); ``after``
+    replaces agent fields of the resolved config (for values equal to a default, e.g. gamma 0.9);
+    ``env_steps`` is the chunk's length (one update per env step)."""
+    base = dict(hidden_dim=64, batch_size=64, actor_lr=1e-3, critic_lr=1e-3)
+    base.update(agent_kw)
+    c = resolve_config(TrainConfig(env="probe", algo=algo, obs_mode=obs_mode, num_envs=4, total_env_steps=env_steps,
+                                   chunk_env_steps=env_steps, demo_episodes=16, buffer_capacity=4000, eval_every=0,
+                                   random_steps=100,
+                                   eval_episodes=16, checkpoint_every=0, progress=False, tensorboard=False,
+                                   agent=AgentConfig(**base)))
+    if after:
+        c = dataclasses.replace(c, agent=dataclasses.replace(c.agent, **after))
+    env, params = make_probe(4, obs_mode, image_size=16)
+    demos = None
+    if c.use_demos:
+        demos = collect_demos(env, params, jax.random.PRNGKey(1), c.demo_episodes)
+        params = rsi_bank_from_demos(env, demos)
+    eval_env, _ = make_probe(16, obs_mode, image_size=16)
+    fns = make_train(c, env, params, demos, eval_env)
+    return c, fns, params, demos
+
+
+def probe_phat(fns, runner, params):
+    return float(jax.jit(fns.evaluate)(runner, jax.random.PRNGKey(5), params)["normalized_performance"].mean())
+
+
+def probe_train(algo, chunks, obs_mode="state", after=None, env_steps=1000, **agent_kw):
+    c, fns, params, demos = probe_train_setup(algo, obs_mode, after, env_steps, **agent_kw)
+    runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
+    first = probe_phat(fns, runner, params)
+    chunk = jax.jit(fns.train_chunk)
+    for _ in range(chunks):
+        runner, m = chunk(runner, params)
+    return c, fns, params, demos, runner, first, probe_phat(fns, runner, params), m

@@ -212,3 +212,50 @@ def test_update_is_finite_and_moves_all_networks():
         assert not all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
     assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(s1))
     assert all(np.isfinite(float(v)) for v in m.values())
+
+
+# ------------------------------------------------------------------------------------------------
+# BC, DrQ and CURL losses (the baselines of reference_setup.md section 9), against hand-computed values
+def test_bc_losses_by_hand():
+    mean = jnp.array([[0.5, 0.0], [0.0, 0.0]])
+    demo = jnp.array([[0.0, 0.0], [0.0, 1.0]])
+    assert float(losses.bc_mse_loss(mean, demo)) == pytest.approx((0.25 + 1.0) / 4)
+    log_std = jnp.array([0.0, math.log(0.5)])
+    # -log N per row, summed over dims: 0.5 z^2 + log sigma + 0.5 log 2 pi
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    row0 = (0.5 * 0.25 + 0 + half_log_2pi) + (0 + math.log(0.5) + half_log_2pi)
+    row1 = (0 + 0 + half_log_2pi) + (0.5 * 4.0 + math.log(0.5) + half_log_2pi)
+    assert float(losses.bc_nll_loss(mean, log_std, demo)) == pytest.approx((row0 + row1) / 2, rel=1e-6)
+
+
+def test_drq_averaged_target_and_critic_loss_by_hand():
+    r = jnp.array([1.0, 2.0])
+    d = jnp.array([1.0, 0.0])
+    # K = 2 views of s': min over critics = [3, 1] and [1, 5]
+    q_next = jnp.array([[[3.0, 5.0], [4.0, 1.0]], [[1.0, 5.0], [2.0, 6.0]]])
+    # y_1 = [1 + 0.9 * 3, 2] = [3.7, 2];  y_2 = [1 + 0.9 * 1, 2] = [1.9, 2]
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next, 0.9), [2.8, 2.0], rtol=1e-6)
+    logp = jnp.array([[1.0, 0.0], [3.0, 0.0]])  # entropy backup, alpha 0.5: y_1 = 3.25, y_2 = 0.55 (row 0)
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next, 0.9, logp, 0.5), [1.9, 2.0], rtol=1e-6)
+    # K = 1 is the plain target
+    np.testing.assert_allclose(losses.drq_target(r, d, q_next[:1], 0.9),
+                               losses.bellman_target(r, d, q_next[0], 0.9), rtol=1e-6)
+    # M = 2 views of s: mean of the two twin-MSE losses (0.5 + 6.5 = 7, 0 + 0 = 0)
+    q = jnp.array([[[1.0, 2.0], [3.0, 4.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    assert float(losses.drq_critic_loss(q, jnp.array([1.0, 1.0]))) == pytest.approx(3.5)
+
+
+def test_curl_logits_labels_by_hand():
+    z_a = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    z_p = jnp.array([[1.0, 0.0], [0.0, 2.0]])
+    w = jnp.array([[1.0, 0.5], [0.0, 1.0]])
+    # raw = z_a W z_p^T = [[1, 1], [0, 2]]; minus the row max -> [[0, 0], [-2, 0]]
+    logits = losses.curl_logits(z_a, z_p, w)
+    np.testing.assert_allclose(logits, [[0.0, 0.0], [-2.0, 0.0]], atol=1e-6)
+    # labels = arange(B): row 0 -> col 0 (p = 1/2), row 1 -> col 1 (p = 1 / (1 + e^-2))
+    want = 0.5 * (math.log(2.0) + math.log(1.0 + math.exp(-2.0)))
+    assert float(losses.curl_loss(logits)) == pytest.approx(want, rel=1e-6)
+    # the positives (key encoder) get no gradient; the anchors and W do
+    g_a, g_p, g_w = jax.grad(lambda a, p, w: losses.curl_loss(losses.curl_logits(a, p, w)), argnums=(0, 1, 2))(
+        z_a, z_p, w)
+    assert float(jnp.abs(g_p).sum()) == 0.0 and float(jnp.abs(g_a).sum()) > 0 and float(jnp.abs(g_w).sum()) > 0
