@@ -121,7 +121,7 @@ class TrainConfig:
 # Fields that may change between a run and its resumption (they do not shape the runner state).
 # num_devices is NOT one, although each seed runs the same ops on the same keys whatever the split:
 # a device's vmap batches num_seeds / num_devices seeds, and XLA reduces and fuses a batch of 1, 2
-# or 4 differently (measured on CPU, tests/test_sharding.py: after 200 env steps the parameters agree
+# or 4 differently (measured on CPU, tests/test_parallel.py: after 200 env steps the parameters agree
 # to ~1e-7 relative, the Adam moments to ~1e-6; training amplifies that). A resume keeps the device
 # count, so it continues bit for bit (train() says so in one line when the count differs; the
 # Checkpointer itself can restore onto any mesh).

@@ -13,7 +13,7 @@ FFI call carries no partitioning rule). Inside ``shard_map`` each device's
 custom call sees only its local ``[seeds_local * envs, ...]`` arrays. Seeds never exchange data,
 so the per-device body has no collectives.
 
-One device is the same code path on a 1-device mesh (tests/test_sharding.py checks it bitwise
+One device is the same code path on a 1-device mesh (tests/test_parallel.py checks it bitwise
 against the plain ``jit(vmap(...))`` the trainer used before).
 """
 

@@ -1,11 +1,11 @@
-"""Sharding scenarios on several CPU host devices, for tests/test_sharding.py.
+"""Sharding scenarios on several CPU host devices, for tests/test_parallel.py.
 
 The device count is fixed when JAX starts (XLA_FLAGS=--xla_force_host_platform_device_count=N), so
 the test runs this script in a subprocess. It only records what each scenario produced (arrays as
-.npz, shardings and error messages as report.json in OUT); the assertions live in test_sharding.py.
+.npz, shardings and error messages as report.json in OUT); the assertions live in test_parallel.py.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu \\
-        python tests/sharding_worker.py OUT [train] [warp] [errors]
+        python tests/parallel_worker.py OUT [train] [warp] [errors]
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 results as one device, the Warp env under shard_map, sharded checkpoints, bad num_devices.
 
 JAX fixes its device count when it starts, so the multi-device runs happen in a subprocess
-(tests/sharding_worker.py, started once for this module with
+(tests/parallel_worker.py, started once for this module with
 XLA_FLAGS=--xla_force_host_platform_device_count=4); it writes what it produced and the
 assertions are here. Settings are test_train.py's small probe config (4 seeds, 200 env steps).
 """
@@ -25,7 +25,7 @@ from dmfd_jax.training.trainer import max_traces
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEVICES = 4
-SEEDS = 4  # sharding_worker.SEEDS
+SEEDS = 4  # parallel_worker.SEEDS
 
 
 @pytest.fixture(scope="module")
@@ -33,10 +33,10 @@ def worker(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("sharding"))
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={DEVICES}".strip()
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, os.path.join(HERE, "sharding_worker.py"), out], env=env,
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "parallel_worker.py"), out], env=env,
                           capture_output=True, text=True, timeout=900)
     if proc.returncode != 0:
-        pytest.fail(f"sharding_worker.py failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
+        pytest.fail(f"parallel_worker.py failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
     with open(os.path.join(out, "report.json")) as f:
         report = json.load(f)
     assert report["devices"] == DEVICES
