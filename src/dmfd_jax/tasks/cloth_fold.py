@@ -97,8 +97,6 @@ class FoldPlan:
     tol: float = 2e-3            # position tolerance of the approach phases (m)
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
     press: float = 0.0           # descend this far below the grasp point with the flag up (m); 0: flag at GRASP
-    regrasp: float = 0.0         # a picker that holds nothing after GRASP descends this much further per step (m)
-    regrasp_steps: int = 0       # ... for at most this many steps before the fold starts anyway
 
 
 def arc_point(start, end, u, y_max, lift=0.0):
@@ -150,15 +148,7 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
             at_grasp = at_grasp & jnp.all(jnp.abs((grasp - pk)[..., 1]) < 0.25 * plan.press, axis=-1)
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
         nxt = jnp.where((nxt == DESCEND) & at_grasp, GRASP, nxt)
-        # ``regrasp``: the fold starts only once every picker holds a particle (closed loop on the grasp, not
-        # on the position alone): a picker that missed keeps its flag up and descends, so noisy demos show the
-        # recovery from a grasp attempted too high instead of a fold with an empty picker.
-        missed = es.phase[:, None] == GRASP
-        if plan.regrasp > 0:
-            missed = missed & (s.held < 0)
-            start_fold = (phase == GRASP) & (~jnp.any(missed, axis=-1) | (k >= plan.regrasp_steps))
-        else:
-            start_fold = phase == GRASP
+        start_fold = phase == GRASP
         end = jnp.clip(target_fn(env_state), low, high)
         arc_len = jnp.pi * jnp.max(jnp.linalg.norm((end - pk)[..., [0, 2]], axis=-1), axis=-1) / 2
         steps = jnp.maximum(plan.min_steps, jnp.ceil(arc_len / plan.speed)).astype(jnp.int32)
@@ -175,9 +165,6 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         target = jnp.where((nxt == APPROACH)[:, None, None], over, target)
         target = jnp.where((nxt == DESCEND)[:, None, None], grasp, target)
         target = jnp.where((nxt == FOLD)[:, None, None], wp, target)
-        if plan.regrasp > 0:
-            lower = jnp.clip(pk.at[..., 1].add(-plan.regrasp), low, high)
-            target = jnp.where(((nxt == GRASP)[:, None] & missed)[..., None], lower, target)
         move = move_towards(target, pk, cfg)
         move = jnp.where((nxt == RELEASE)[:, None, None], jnp.asarray([0.0, plan.rise, 0.0]), move)
         hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD) | ((nxt == DESCEND) & (plan.press > 0))
@@ -204,10 +191,8 @@ class ClothFoldPlan(FoldPlan):
 # a centimetre off still grasps when it raises the flag. The first plan grasped from 2 cm outside the edge
 # after a 2 mm approach, a bottleneck its imitators could not hit. (``press``, the pinned diagonal expert's
 # pressing grasp, is not used here: with it the CPU budget's policies learned worse,
-# experiments/results/learning_cpu_press_cloth_fold.json.) ``regrasp``: a trained policy's grasps miss when its
-# picker arrives a few millimetres too high (the reach leaves ~3 mm of height); the expert's noisy demos then
-# show it descending with the flag up until it holds, instead of folding with an empty picker.
-CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015, regrasp=0.01, regrasp_steps=4)
+# experiments/results/learning_cpu_press_cloth_fold.json.)
+CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015)
 
 
 # ------------------------------------------------------------------------------------------
