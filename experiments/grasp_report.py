@@ -1,0 +1,107 @@
+"""Per-episode grasp report of a trained run (a diagnosis tool for the picker tasks): the run's final
+evaluation episodes replayed with its policies (the trainer's evaluation keys, mean actions), and the task's
+expert from the same starts. For every episode and picker: the first flag-up step, the first step it holds a
+particle, which particle (grid index), the last step it holds one, the steps held, and the final p_hat.
+
+    python experiments/grasp_report.py RUN_DIR [--out report.json]
+
+A grasp that never happens (held -1 throughout) after a flag-up step means the picker was out of reach when
+it raised the flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _episodes(held, pick, phat) -> list[dict]:
+    """held [T, E, P], pick [T, E, P] bool, phat [T, E] -> one record per episode."""
+    out = []
+    for e in range(held.shape[1]):
+        h, f = held[:, e], pick[:, e]
+        first = lambda m: [int(np.argmax(m[:, i])) if m[:, i].any() else -1 for i in range(m.shape[1])]  # noqa: E731
+        grasp = first(h >= 0)
+        out.append(dict(final_p_hat=float(phat[-1, e]), first_flag_step=first(f), first_grasp_step=grasp,
+                        first_particle=[int(h[g, i]) if g >= 0 else -1 for i, g in enumerate(grasp)],
+                        last_held_step=[int(np.nonzero(h[:, i] >= 0)[0].max()) if (h[:, i] >= 0).any() else -1
+                                        for i in range(h.shape[1])],
+                        steps_held=[int(x) for x in (h >= 0).sum(0)]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from dmfd_jax.agents.dmfd import make_agent
+    from dmfd_jax.training.checkpoint import Checkpointer
+    from dmfd_jax.training.config import config_from_dict, num_chunks
+    from dmfd_jax.training.inputs import make_env
+    from dmfd_jax.training.trainer import eval_keys
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir")
+    ap.add_argument("--out", default=None, help="JSON (default RUN_DIR/grasp_report.json)")
+    argv = sys.argv[1:] if argv is None else argv
+    a = ap.parse_args(argv)
+    ckpt = Checkpointer(os.path.join(a.run_dir, "checkpoints"))
+    config = config_from_dict(ckpt.read_config(None))
+    env, params = make_env(config.env, config.eval_episodes, config.obs_mode, config.horizon)
+    agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
+    _, ts = env.reset(jax.random.PRNGKey(0), params)
+    obs1 = jax.tree.map(lambda x: x[:1], ts.obs)
+    target = jax.eval_shape(jax.vmap(lambda k: agent.init(k, obs1).actor_params),
+                            jax.random.split(jax.random.PRNGKey(0), config.num_seeds))
+    actor_params, step = ckpt.restore_policy(target, None)
+    keys = eval_keys(config, num_chunks(config) - 1)  # the final evaluation's keys, one per seed
+
+    def rollout(act, key):  # as trainer.evaluate_policy, recording the grasps
+        k0, key = jax.random.split(key)
+        state, ts = env.reset(k0, params)
+        carry0 = (state, ts, env.expert.init(state, params))
+
+        def body(carry, k):
+            state, ts, es = carry
+            ka, ks = jax.random.split(k)
+            es, a = act(ka, es, state, ts)
+            state, ts = env.step(ks, state, jnp.clip(a, -1.0, 1.0), params)
+            pick = a.reshape(env.num_envs, -1, 4)[..., 3] > 0
+            return (state, ts, es), (state.sim.held, pick, ts.info["normalized_performance"])
+
+        return jax.lax.scan(body, carry0, jax.random.split(key, env.horizon))[1]
+
+    def policy(p):
+        return lambda k, es, state, ts: (es, agent.act(p, ts.obs))
+
+    def expert(k, es, state, ts):
+        return env.expert.act(k, es, state, params)
+
+    pol = jax.device_get(jax.jit(jax.vmap(lambda p, k: rollout(policy(p), k)))(actor_params, keys))
+    exp = jax.device_get(jax.jit(jax.vmap(lambda k: rollout(expert, k)))(keys))
+    from dmfd_jax.provenance import commit
+
+    report = {"commit": commit(), "command": "python experiments/grasp_report.py " + " ".join(argv or []),
+              "run_dir": a.run_dir, "env": config.env, "algo": config.algo, "checkpoint_step": int(step),
+              "policy": [_episodes(*(x[s] for x in pol)) for s in range(config.num_seeds)],
+              "expert": [_episodes(*(x[s] for x in exp)) for s in range(config.num_seeds)]}
+    for who in ("policy", "expert"):
+        eps = [e for seed in report[who] for e in seed]
+        missed = sum(any(g < 0 for g in e["first_grasp_step"]) for e in eps)
+        empty = sum(all(g < 0 for g in e["first_grasp_step"]) for e in eps)
+        mean = float(np.mean([e["final_p_hat"] for e in eps]))
+        report[f"{who}_summary"] = dict(episodes=len(eps), mean_final_p_hat=mean, some_picker_never_held=missed,
+                                        no_picker_held=empty)
+        print(who, report[f"{who}_summary"])
+    out = a.out or os.path.join(a.run_dir, "grasp_report.json")
+    with open(out, "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"report: {out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
