@@ -37,10 +37,8 @@ def _episodes(held, pick, phat) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from dmfd_jax.agents.dmfd import make_agent
-    from dmfd_jax.training.checkpoint import Checkpointer
-    from dmfd_jax.training.config import config_from_dict, num_chunks
-    from dmfd_jax.training.inputs import make_env
+    from dmfd_jax.real.policy import load_policy
+    from dmfd_jax.training.config import num_chunks
     from dmfd_jax.training.trainer import eval_keys
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,15 +46,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", default=None, help="JSON (default RUN_DIR/grasp_report.json)")
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
-    ckpt = Checkpointer(os.path.join(a.run_dir, "checkpoints"))
-    config = config_from_dict(ckpt.read_config(None))
-    env, params = make_env(config.env, config.eval_episodes, config.obs_mode, config.horizon)
-    agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
-    _, ts = env.reset(jax.random.PRNGKey(0), params)
-    obs1 = jax.tree.map(lambda x: x[:1], ts.obs)
-    target = jax.eval_shape(jax.vmap(lambda k: agent.init(k, obs1).actor_params),
-                            jax.random.split(jax.random.PRNGKey(0), config.num_seeds))
-    actor_params, step = ckpt.restore_policy(target, None)
+    try:
+        episodes = load_policy(a.run_dir, need_image=False).config.eval_episodes
+        loaded = load_policy(a.run_dir, num_envs=episodes, need_image=False)  # one env per evaluation episode
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    config, env, params, agent = loaded.config, loaded.env, loaded.params, loaded.agent
+    actor_params, step = loaded.actor_params, loaded.step
     keys = eval_keys(config, num_chunks(config) - 1)  # the final evaluation's keys, one per seed
 
     def rollout(act, key):  # as trainer.evaluate_policy, recording the grasps
