@@ -47,8 +47,9 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     try:
-        episodes = load_policy(a.run_dir, need_image=False).config.eval_episodes
-        loaded = load_policy(a.run_dir, num_envs=episodes, need_image=False)  # one env per evaluation episode
+        loaded = load_policy(a.run_dir, num_envs=None, need_image=False)  # one env per evaluation episode
+        if not hasattr(loaded.env, "expert") or not hasattr(loaded.env, "task"):
+            raise ValueError(f"{a.run_dir} trained on {loaded.config.env!r}, which has no pickers to report on")
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

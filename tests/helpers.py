@@ -74,11 +74,7 @@ def probe_train_setup(algo, obs_mode="state", after=None, env_steps=1000, **agen
                                    agent=AgentConfig(**base)))
     if after:
         c = dataclasses.replace(c, agent=dataclasses.replace(c.agent, **after))
-    env, params = make_probe(4, obs_mode, image_size=16)
-    demos = None
-    if c.use_demos:
-        demos = collect_demos(env, params, jax.random.PRNGKey(1), c.demo_episodes)
-        params = rsi_bank_from_demos(env, demos)
+    env, params, demos = probe_setup(c, image_size=16)
     eval_env, _ = make_probe(16, obs_mode, image_size=16)
     fns = make_train(c, env, params, demos, eval_env)
     return c, fns, params, demos

@@ -29,10 +29,11 @@ class LoadedPolicy:
         return jax.tree.map(lambda x: x[i], self.actor_params)
 
 
-def load_policy(run_dir: str, num_envs: int = 1, step: int | None = None, horizon: int | None = None,
+def load_policy(run_dir: str, num_envs: int | None = 1, step: int | None = None, horizon: int | None = None,
                 need_image: bool = True) -> LoadedPolicy:
-    """The checkpoint's policy and an env of its task. ValueError (one line) if there is none,
-    or it is a state policy where ``need_image`` (a camera can give only images)."""
+    """The checkpoint's policy and an env of its task with ``num_envs`` envs (None: the run's evaluation
+    episodes, one env each). ValueError (one line) if there is none, or it is a state policy where
+    ``need_image`` (a camera can give only images)."""
     from ..agents.dmfd import make_agent
     from ..training.checkpoint import Checkpointer, CheckpointError
     from ..training.config import config_from_dict
@@ -46,7 +47,8 @@ def load_policy(run_dir: str, num_envs: int = 1, step: int | None = None, horizo
         config = config_from_dict(ckpt.read_config(step))
         if need_image and config.obs_mode != "image":
             raise ValueError(f"{run_dir} holds a {config.obs_mode!r} policy; a camera needs an image policy")
-        env, params = make_env(config.env, num_envs, config.obs_mode, horizon or config.horizon)
+        envs = config.eval_episodes if num_envs is None else num_envs
+        env, params = make_env(config.env, envs, config.obs_mode, horizon or config.horizon)
         agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
         _, ts = env.reset(jax.random.PRNGKey(0), params)
         obs1 = jax.tree.map(lambda x: x[:1], ts.obs)
