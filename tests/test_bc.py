@@ -27,9 +27,10 @@ def test_bc_reproduces_expert_and_ignores_online_rows():
 
 @pytest.mark.slow
 def test_bc_image_learns_probe():
-    """BC-image (the reference's 3-conv BC CNN) clones the expert from 16 px probe images in 200 updates
-    (kept short: the gradients of its 4 x 4 convolutions are costly on a CPU)."""
-    c, fns, params, demos, runner, first, last, m = probe_train("bc", 1, "image", batch_size=32, env_steps=200)
+    """BC-image (the reference's 3-conv BC CNN, at half its widths) clones the expert from 16 px probe images
+    in 200 updates (kept short: the gradients of its 4 x 4 convolutions are costly on a CPU)."""
+    c, fns, params, demos, runner, first, last, m = probe_train("bc", 1, "image", batch_size=32, env_steps=200,
+                                                                encoder_channels=16)
     assert c.agent.encoder == "bc" and "ImageEncoder_0" in runner.agent.actor_params["params"]
     assert last > first + 0.3, (first, last)
 

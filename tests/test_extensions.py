@@ -68,7 +68,8 @@ def test_image_baselines_learn_probe(algo):
     """Pixels only for the actor (16 px probe images, in-update random shifts): 2,000 env steps, with
     gamma 0.9 for the 10-step probe (the presets' 0.99 is for 75-step tasks; with it sac_curl was seen
     at -0.23 -> -0.05 after 2 chunks, sac_drq at -0.34 -> 0.47)."""
-    *_, first, last, m = probe_train(algo, 2, "image", after=dict(gamma=0.9), hidden_dim=64, batch_size=32)
+    *_, first, last, m = probe_train(algo, 2, "image", after=dict(gamma=0.9), hidden_dim=64, batch_size=32,
+                                      encoder_channels=16)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert last > first + 0.3, (first, last)
 

@@ -101,6 +101,23 @@ def test_image_encoders(kind, feat):
         assert n_conv == 4 and "LayerNorm_0" in p["params"]
 
 
+@pytest.mark.parametrize("kind,widths", [("paper", (8, 8, 8, 8)), ("code", (8, 8, 8, 8)), ("bc", (16, 32, 64))])
+def test_encoder_channels_reach_every_encoder(kind, widths):
+    """AgentConfig.encoder_channels sets the filters of the actor's and both critics' encoders (the BC CNN
+    at 2x, 4x, 8x); the default stays the paper's 32."""
+    assert resolve_agent_config(AgentConfig(), "dmfd").encoder_channels == 32
+    c = resolve_agent_config(AgentConfig(hidden_dim=16, encoder=kind, encoder_channels=8), "dmfd")
+    agent = make_agent(c, 4, True)
+    s = agent.init(jax.random.PRNGKey(0), _obs(image=32))
+    actor = s.actor_params["params"]["ImageEncoder_0"]
+    critics = s.critic_params["params"]["VmapCritic_0"]["ImageEncoder_0"]
+    assert tuple(actor[f"Conv_{i}"]["kernel"].shape[-1] for i in range(len(widths))) == widths
+    assert tuple(critics[f"Conv_{i}"]["kernel"].shape[-1] for i in range(len(widths))) == widths
+    assert f"Conv_{len(widths)}" not in actor
+    with pytest.raises(ValueError, match="encoder_channels"):
+        make_agent(resolve_agent_config(AgentConfig(encoder_channels=0), "dmfd"), 4, True)
+
+
 def test_asymmetric_twin_critic_image():
     obs = _obs(image=32)
     act = jnp.zeros((3, 4))

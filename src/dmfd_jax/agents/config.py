@@ -26,6 +26,9 @@ class AgentConfig:
     """Image encoder: 'paper' (4 conv 3x3/32/stride 1, flattened) or 'code' (conv stride 2 first, 50-d LN+tanh)."""
     feature_dim: int | None = None
     """Feature size of the 'code' image encoder."""
+    encoder_channels: int | None = None
+    """Filters of each conv layer of the 'paper' and 'code' image encoders (paper: 32); the 'bc' CNN's three
+    layers have 2x, 4x and 8x as many (the reference's 64, 128, 256 at 32)."""
     critic_inputs: str | None = None
     """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
     'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""
@@ -105,6 +108,7 @@ AGENT_DEFAULTS: dict = dict(
     activation="tanh",
     encoder="paper",
     feature_dim=50,
+    encoder_channels=32,
     critic_inputs="image+state",
     gamma=0.9,
     tau=0.005,
@@ -221,7 +225,7 @@ def check_agent_config(c: AgentConfig) -> None:
         raise ValueError(f"gamma must be in (0, 1], got {c.gamma}")
     if not 0.0 < c.tau <= 1.0:
         raise ValueError(f"tau must be in (0, 1], got {c.tau}")
-    for name in ("hidden_dim", "batch_size", "feature_dim", "actor_update_every"):
+    for name in ("hidden_dim", "batch_size", "feature_dim", "encoder_channels", "actor_update_every"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
     if c.awac_beta <= 0:

@@ -14,6 +14,9 @@ reduced state and the action. Encoders (input uint8 [B, H, W, 3], divided by 255
 * ``"bc"``: Conv(64, 128, 256; 4x4, stride 2, pad 1) + tanh, flattened (32 -> 16 -> 8 -> 4; 4096): the
   reference's BC-image CNN (``run_bc.py``).
 
+``AgentConfig.encoder_channels`` (default 32, the paper's) scales every encoder: the 32 filters above,
+and the BC CNN's 64, 128, 256 as 2x, 4x, 8x of it (the probe tests run narrower ones on a CPU).
+
 Actor head: mean = tanh(Dense(A)); state-independent log sigma = lo + (hi - lo) sigmoid(theta),
 (lo, hi) = (-6, 0), theta initialised 0 (sigma_0 = e^-3); a = mean + sigma eps, no tanh on the
 sample; the deterministic (evaluation) action is the mean.
@@ -39,7 +42,7 @@ ENCODERS = ("paper", "code", "bc")
 
 class ImageEncoder(nn.Module):
     kind: str = "paper"
-    channels: int = 32
+    channels: int = 32           # filters of each conv ("paper", "code"); "bc" widens 2x, 4x, 8x of it
     feature_dim: int = 50
     dtype: Any = jnp.float32
 
@@ -47,7 +50,7 @@ class ImageEncoder(nn.Module):
     def __call__(self, image: jnp.ndarray) -> jnp.ndarray:
         x = image.astype(self.dtype) / 255.0
         if self.kind == "bc":
-            for ch in (64, 128, 256):
+            for ch in (2 * self.channels, 4 * self.channels, 8 * self.channels):
                 x = jnp.tanh(nn.Conv(ch, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), dtype=self.dtype)(x))
             return x.reshape(x.shape[:-3] + (-1,))
         strides = (2, 1, 1, 1) if self.kind == "code" else (1, 1, 1, 1)
@@ -114,11 +117,12 @@ class Actor(nn.Module):
     log_std_max: float = 0.0
     dtype: Any = jnp.float32
     obs_norm: bool = False
+    encoder_channels: int = 32
 
     @nn.compact
     def __call__(self, obs: Observation):
         if self.use_image:
-            x = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
+            x = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype)(obs.image)
         else:
             x = (StateNorm()(obs.state) if self.obs_norm else obs.state).astype(self.dtype)
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(x)
@@ -142,6 +146,7 @@ class Critic(nn.Module):
     feature_dim: int = 50
     dtype: Any = jnp.float32
     inputs: str = "image+state"
+    encoder_channels: int = 32
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
@@ -150,7 +155,7 @@ class Critic(nn.Module):
         if not (image and self.inputs == "image"):
             parts = [obs.state.astype(self.dtype)] + parts
         if image:
-            feat = ImageEncoder(self.encoder, feature_dim=self.feature_dim, dtype=self.dtype)(obs.image)
+            feat = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype)(obs.image)
             parts = [feat.astype(self.dtype)] + parts
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(jnp.concatenate(parts, axis=-1))
         return nn.Dense(1, dtype=self.dtype)(x)[..., 0].astype(jnp.float32)
@@ -169,6 +174,7 @@ class TwinCritic(nn.Module):
     num_critics: int = 2
     inputs: str = "image+state"
     obs_norm: bool = False
+    encoder_channels: int = 32
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
@@ -177,4 +183,4 @@ class TwinCritic(nn.Module):
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
         return ensemble(self.use_image, self.hidden_dim, self.activation, self.encoder, self.feature_dim,
-                        self.dtype, self.inputs)(obs, action)
+                        self.dtype, self.inputs, self.encoder_channels)(obs, action)
