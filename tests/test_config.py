@@ -45,3 +45,22 @@ def test_an_unresolved_agent_config_is_refused():
 
     with pytest.raises(ValueError, match="not resolved"):
         make_agent(AgentConfig(), 2, False)
+
+
+def test_a_config_saved_before_a_new_agent_field_loads_with_its_default():
+    """A run's config.json written by code without a later agent field (here encoder_channels) loads as the
+    agent it trained: the field takes its default, and the resolved config passes the agent's checks."""
+    import dataclasses
+
+    from dmfd_jax.agents.config import check_agent_config
+    from dmfd_jax.training.config import config_from_dict
+
+    c = resolve_config(TrainConfig(env="straighten_rope", algo="dmfd", obs_mode="image", budget="cpu"))
+    saved = dataclasses.asdict(c)
+    del saved["agent"]["encoder_channels"]
+    back = config_from_dict(saved)
+    assert back.agent.encoder_channels == AGENT_DEFAULTS["encoder_channels"] == 32
+    assert back == c
+    check_agent_config(back.agent)
+    with pytest.raises(TypeError):  # a field this code does not know is not silently dropped
+        config_from_dict({**saved, "agent": {**saved["agent"], "no_such_field": 1}})

@@ -20,7 +20,7 @@ from typing import Any
 import jax
 
 from .. import env as env_lib
-from ..agents.config import ALGOS, AgentConfig, check_agent_config, resolve_agent_config
+from ..agents.config import AGENT_DEFAULTS, ALGOS, AgentConfig, check_agent_config, resolve_agent_config
 from .parallel import resolve_num_devices
 
 PROBE_ENVS = env_lib.TEST_ENVS
@@ -306,6 +306,10 @@ def config_to_dict(c: TrainConfig) -> dict:
 
 
 def config_from_dict(d: dict) -> TrainConfig:
+    """The TrainConfig a run saved (its config.json). An agent field the run's code did not have yet is
+    filled with its default: a new field's default keeps the behaviour of the code before it, so a run
+    saved earlier still loads, as the agent it trained."""
     d = dict(d)
-    agent = AgentConfig(**d.pop("agent"))
+    saved = d.pop("agent")
+    agent = AgentConfig(**{**{k: v for k, v in AGENT_DEFAULTS.items() if k not in saved}, **saved})
     return TrainConfig(agent=agent, **d)
