@@ -184,7 +184,6 @@ class ClothFoldPlan(FoldPlan):
     out: float = 0.02        # grasp from this far outside the edge (m), see ClothFold.expert
     margin: float = 0.01     # a partner this close to the pickers' z bound counts as out of reach (m)
     lift: float = 0.05
-    gap: float = 0.002       # sphere surface to the grasped particle's contact radius at the grasp (m); < 0 presses
 
 
 # The pickers fly in at grasp height (the spheres just clear the cloth, where every particle within ~2.6 cm
@@ -193,7 +192,7 @@ class ClothFoldPlan(FoldPlan):
 # after a 2 mm approach, a bottleneck its imitators could not hit. (``press``, the pinned diagonal expert's
 # pressing grasp, is not used here: with it the CPU budget's policies learned worse,
 # experiments/results/learning_cpu_press_cloth_fold.json.)
-CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.056, tol=0.01, grasp_tol=0.015, gap=-0.004)
+CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015)
 
 
 # ------------------------------------------------------------------------------------------
@@ -302,7 +301,7 @@ class ClothFold(Task):
     # -- expert -------------------------------------------------------------------------------
     def expert(self, env, plan: ClothFoldPlan = CLOTH_FOLD_PLAN) -> Expert:
         nx, ny = self.nx, self.ny
-        up = self.spec.pickers.radius + self.spec.object.contact_radius + plan.gap
+        up = self.spec.pickers.radius + self.spec.object.contact_radius + 0.002
         half = ny // 2
 
         def rows(env_state):
