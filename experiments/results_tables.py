@@ -39,6 +39,18 @@ def learning() -> str:
     return "\n".join(rows)
 
 
+def learning_gpu() -> str:
+    rows = ["| env | obs | algo | budget | seeds × episodes | per-seed p̂(H) | mean | env steps | demos | device "
+            "| commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in _load("learning_gpu.json"):
+        seeds = ", ".join(f"{x:.3f}" for x in r["per_seed_final_p_hat"])
+        done = f"{r['env_steps']:,}" + ("" if r.get("complete", True) else f" (of {r['target_env_steps']:,})")
+        rows.append(f"| {r['env']} | {r['obs_mode']} | {r['algo']} | {r['budget']} | {r['seeds']} × "
+                    f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** | {done} | {r['demo_episodes']:,} "
+                    f"(noise {r['demo_noise']}) | {r['device']} | {r['commit']} |")
+    return "\n".join(rows)
+
+
 def experts() -> str:
     rows = ["| task | grid | episodes | ours p̂(H) mean ± std | paper's expert | device | commit |",
             "|---|---|---|---|---|---|---|"]
@@ -108,8 +120,8 @@ def bench_gym() -> str:
     return "\n".join(rows)
 
 
-TABLES = {"learning": learning, "experts": experts, "bench_sim": bench_sim, "graph_modes": graph_modes,
-          "bench_render": bench_render, "bench_gym": bench_gym}
+TABLES = {"learning": learning, "learning_gpu": learning_gpu, "experts": experts, "bench_sim": bench_sim,
+          "graph_modes": graph_modes, "bench_render": bench_render, "bench_gym": bench_gym}
 MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 
 

@@ -2,12 +2,18 @@
 # Issue 12 section 4 on the GPU machine (after .devwarp/b/unpack.sh): Cloth Fold Diagonal Unpinned from
 # images, the paper's budget (1024-wide nets, x50 rewards, no offline phase), 3 seeds, 60,000 env steps (the
 # paper's real-robot checkpoint). Deviations, named: DEMOS (default 2000, not 8000, to fit one 10-minute
-# command) DART-noised at 0.08 (the paper's demos are noise-free). Extra arguments go to train.py (they win).
+# command) DART-noised at 0.08 (the paper's demos are noise-free; experts.py spreads the noise 0..0.08 over
+# each batch of 100 episodes, train.py's own demos over its 50 envs). Extra arguments go to train.py (they win).
 #   COMMIT=<sha> NAME=diag_image_60k [ENV=cloth_fold_diag OBS=image] bash experiments/device/gpu_learn.sh [--reward-norm True ...]
 # The run folder lives under /tmp (its checkpoint holds the image replay buffer, gigabytes); its logs,
 # curves and final_eval.json are copied to $OUT.
+# A run longer than one command goes over several calls on the same warm machine: the demos are made once
+# (experiments/experts.py, into /tmp/demos) and loaded by every call, and a checkpoint every chunk lets the
+# next call resume where the last one's LIMIT stopped it (without both, each call started again and spent
+# most of its 10 minutes regenerating 2000 image demos).
 set -uo pipefail
-export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
+export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 NAME=${NAME:-diag_image_60k}
 RUN=/tmp/runs/$NAME
@@ -16,9 +22,18 @@ if [[ -d .devwarp/py ]]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
-timeout ${LIMIT:-540} python3 experiments/train.py --env "${ENV:-cloth_fold_diag}" --obs-mode "${OBS:-image}" --algo dmfd --budget paper \
-  --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 --demo-episodes "${DEMOS:-2000}" \
-  --demo-noise 0.08 --run-dir "$RUN" --no-progress --no-gif "$@" 2>&1 | tee "$OUT/$NAME.log" | tail -n 30
+DEMO_SET=/tmp/demos/$NAME
+if [[ ! -f $DEMO_SET.npz ]]; then  # written under another name and renamed once whole: a kill leaves no set
+  if timeout ${LIMIT:-540} python3 experiments/experts.py --env "${ENV:-cloth_fold_diag}" --obs "${OBS:-image}" \
+      --episodes "${DEMOS:-2000}" --noise 0.08 --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
+    mv "$DEMO_SET.partial.json" "$DEMO_SET.json" && mv "$DEMO_SET.partial.npz" "$DEMO_SET.npz"
+  fi
+fi
+left=$(( ${LIMIT:-540} - ($(date +%s) - start) ))
+timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "${ENV:-cloth_fold_diag}" --obs-mode "${OBS:-image}" \
+  --algo dmfd --budget paper --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 \
+  --checkpoint-every 10000 --demos-path "$DEMO_SET" --run-dir "$RUN" --no-progress --no-gif "$@" 2>&1 \
+  | tee -a "$OUT/$NAME.log" | tail -n 30
 echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} args $*" | tee "$OUT/$NAME.wall.txt"
 mkdir -p "$OUT/$NAME"
 find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;
