@@ -11,7 +11,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .model import BEND_DIRECTIONS, NUM_XPBD_SLOTS, NUM_XPBD_STENCIL, SELF_COLLISION_FILTER, STENCIL, Model
+from .model import (
+    BEND_DIRECTIONS,
+    NUM_XPBD_GS_SLOTS,
+    NUM_XPBD_SLOTS,
+    NUM_XPBD_STENCIL,
+    SELF_COLLISION_FILTER,
+    STENCIL,
+    XPBD_GS_SLOTS,
+    Model,
+)
 from .state import SimConfig, SimState, xpbd_coefficients
 
 _EPS = 1e-9
@@ -312,6 +321,86 @@ def solve_xpbd(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
     return jnp.where((w > 0.0)[..., None], p, x), lam
 
 
+def xpbd_gs_colour(model: Model, xg, wg, lam, slot: int, residue: int, cfg: SimConfig):
+    """Mirror of ``xpbd_gs_kernel``: one colour of one Gauss-Seidel slot (model.XPBD_GS_SLOTS) on the
+    grid: xg [E, ny, nx, 3], wg [E, ny, nx] effective inverse masses, lam [E, ny, nx, slots]. The
+    colour's constraints share no particle, so their corrections apply at once."""
+    ny, nx = model.ny, model.nx
+    dr, dc, k, kind, axis, period = XPBD_GS_SLOTS[slot]
+    a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
+    rows = jnp.arange(ny)[:, None]
+    cols = jnp.arange(nx)[None, :]
+    own = jnp.broadcast_to(((cols if axis == 1 else rows) % period) == residue, (ny, nx))
+    on = (model.stiffness[:, k] > 0.0)[:, None, None]
+    ls = lam[..., slot]
+    if kind == 0:
+        rl = model.rest[:, k][:, None, None]
+        alpha = (a_stretch if k < 4 else a_shear) * rl * rl
+        xj, valid = _shift(xg, dr, dc, ny, nx)
+        wj, _ = _shift(wg, dr, dc, ny, nx)
+        d = xg - xj
+        length = _norm(d)
+        den = wg + wj + alpha
+        ok = (own & valid)[None] & on & (length > _EPS) & (den > 0.0)
+        dl = jnp.where(ok, cfg.relaxation * (-(length - rl) - alpha * ls) / jnp.where(ok, den, 1.0), 0.0)
+        safe = jnp.where(ok, length, 1.0)
+        ci = d * (wg * dl / safe)[..., None]
+        cj, _ = _shift(d * (wj * dl / safe)[..., None], -dr, -dc, ny, nx)
+        ok_j, _ = _shift(ok, -dr, -dc, ny, nx)
+        xg = jnp.where(ok[..., None], xg + ci, xg)
+        xg = jnp.where(ok_j[..., None], xg - cj, xg)
+    else:
+        sp = model.rest[:, 0 if dc else 2][:, None, None]
+        alpha = a_bend * (sp * sp) * (sp * sp)
+        xm, vm = _shift(xg, -dr, -dc, ny, nx)
+        xp, vp = _shift(xg, dr, dc, ny, nx)
+        wm, _ = _shift(wg, -dr, -dc, ny, nx)
+        wpp, _ = _shift(wg, dr, dc, ny, nx)
+        v = xm - 2.0 * xg + xp
+        length = _norm(v)
+        den = wm + 4.0 * wg + wpp + alpha
+        ok = (own & vm & vp)[None] & on & (length > _EPS) & (den > 0.0)
+        dl = jnp.where(ok, cfg.relaxation * (-length - alpha * ls) / jnp.where(ok, den, 1.0), 0.0)
+        safe = jnp.where(ok, length, 1.0)
+        cm, _ = _shift(v * (wm * dl / safe)[..., None], dr, dc, ny, nx)
+        cc = v * (-2.0 * wg * dl / safe)[..., None]
+        cp, _ = _shift(v * (wpp * dl / safe)[..., None], -dr, -dc, ny, nx)
+        ok_m, _ = _shift(ok, dr, dc, ny, nx)
+        ok_p, _ = _shift(ok, -dr, -dc, ny, nx)
+        xg = jnp.where(ok[..., None], xg + cc, xg)
+        xg = jnp.where(ok_m[..., None], xg + cm, xg)
+        xg = jnp.where(ok_p[..., None], xg + cp, xg)
+    lam = lam.at[..., slot].set(jnp.where(ok, ls + dl, ls))
+    return xg, lam
+
+
+def xpbd_gs_contacts(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
+    """Mirror of ``xpbd_gs_contacts_kernel``: self-collision averaged, then contact projection."""
+    p = x
+    if cand is not None:
+        acc_s, cnt_s = self_collision(model, x, x0, w, cand, cfg, jnp.zeros_like(x), jnp.zeros_like(w))
+        p = p + jnp.where((cnt_s > 0.0)[..., None],
+                          acc_s * (cfg.relaxation / jnp.maximum(cnt_s, 1.0))[..., None], 0.0)
+    p = project_contacts(model, p, x0, picker_q)
+    return jnp.where((w > 0.0)[..., None], p, x)
+
+
+def solve_xpbd_gs(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
+    """One Gauss-Seidel pass of XPBD (warp_ops' launch order): every colour of every slot of
+    model.XPBD_GS_SLOTS in turn, then :func:`xpbd_gs_contacts`. ``lam`` [E, N, NUM_XPBD_GS_SLOTS]:
+    each constraint's multiplier, kept with its owner; returns the new positions and multipliers."""
+    e, n, _ = x.shape
+    ny, nx = model.ny, model.nx
+    xg = x.reshape(e, ny, nx, 3)
+    wg = w.reshape(e, ny, nx)
+    lg = lam.reshape(e, ny, nx, NUM_XPBD_GS_SLOTS)
+    for slot, (_, _, _, _, axis, period) in enumerate(XPBD_GS_SLOTS):
+        for residue in range(min(period, ny if axis == 0 else nx)):
+            xg, lg = xpbd_gs_colour(model, xg, wg, lg, slot, residue, cfg)
+    x = xpbd_gs_contacts(model, xg.reshape(e, n, 3), x0, w, cand, picker_q, cfg)
+    return x, lg.reshape(e, n, NUM_XPBD_GS_SLOTS)
+
+
 def finalize(model: Model, x0, xf, qd, w, cfg: SimConfig):
     """Mirror of ``finalize_kernel``: Coulomb friction on the substep's tangential motion,
     velocity from positions, sleep threshold, speed clamp."""
@@ -354,7 +443,12 @@ def sim_step(model: Model, state: SimState, action, cfg: SimConfig) -> SimState:
     def substep(_, carry):
         q, qd = carry
         x0, x = predict(q, qd, w, cfg)
-        if cfg.solver == "xpbd":
+        if cfg.solver == "xpbd" and cfg.xpbd_sweep == "gauss_seidel":
+            lam = jnp.zeros(q.shape[:2] + (NUM_XPBD_GS_SLOTS,), q.dtype)
+            x, _ = jax.lax.fori_loop(
+                0, cfg.iterations, lambda _, c: solve_xpbd_gs(model, c[0], x0, w, c[1], cand, picker_q, cfg),
+                (x, lam))
+        elif cfg.solver == "xpbd":
             # the multipliers start from zero every substep (XPBD's lambda is per time step)
             lam = jnp.zeros(q.shape[:2] + (NUM_XPBD_SLOTS,), q.dtype)
             x, _ = jax.lax.fori_loop(

@@ -693,6 +693,126 @@ def solve_xpbd_kernel(
     x_out[e, i] = p
 
 
+# --- XPBD, Gauss-Seidel sweep (SimConfig.xpbd_sweep = "gauss_seidel") ---------------------------
+# The same constraints and compliances as the Jacobi pass above, solved one colour at a time
+# (model.XPBD_GS_SLOTS): every thread owns one constraint, whose particles no other constraint of its
+# colour touches, so it updates them in place with no atomics and no races, and the next colour sees
+# the result. No mass splitting: each constraint's step uses its particles' own inverse masses, as
+# sequential XPBD does, and the multiplier lambda is stored once, with the constraint's owner. This
+# converges in far fewer passes than Jacobi (whose split masses shrink every correction by the
+# particle's constraint count), so the solve error no longer grows with the grid. Self-collision and
+# contacts stay a Jacobi pass after the colours (xpbd_gs_contacts_kernel), as in the other solvers.
+
+
+@wp.kernel
+def xpbd_gs_kernel(
+    x: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    rest: wp.array2d(dtype=float),
+    stiffness: wp.array2d(dtype=float),
+    nx: int,
+    ny: int,
+    slot: int,
+    dr: int,
+    dc: int,
+    k_enable: int,
+    k_rest: int,
+    kind: int,
+    axis: int,
+    residue: int,
+    period: int,
+    relaxation: float,
+    alpha_coef: float,
+    lam: wp.array3d(dtype=float),
+):
+    """One colour of one constraint slot: launch (env, a, b) owns the constraint at row a, column
+    residue + period b (axis 1) or row residue + period a, column b (axis 0). ``alpha_coef`` is the
+    slot's coefficient of state.xpbd_coefficients. Updates x and lam in place."""
+    e, ta, tb = wp.tid()
+    r = ta
+    c = tb
+    if axis == 0:
+        r = residue + period * ta
+    else:
+        c = residue + period * tb
+    if stiffness[e, k_enable] <= 0.0:
+        return
+    if kind == 0:
+        rj = r + dr
+        cj = c + dc
+        if in_grid(r, c, nx, ny) and in_grid(rj, cj, nx, ny):
+            i = r * nx + c
+            j = rj * nx + cj
+            wi = eff_w(inv_mass, held, e, i)
+            wj = eff_w(inv_mass, held, e, j)
+            d = x[e, i] - x[e, j]
+            length = wp.length(d)
+            rl = rest[e, k_rest]
+            alpha = alpha_coef * rl * rl
+            den = wi + wj + alpha
+            if length > EPS and den > 0.0:
+                dl = relaxation * (-(length - rl) - alpha * lam[e, i, slot]) / den
+                lam[e, i, slot] = lam[e, i, slot] + dl
+                x[e, i] = x[e, i] + d * (wi * dl / length)
+                x[e, j] = x[e, j] - d * (wj * dl / length)
+    else:
+        if in_grid(r - dr, c - dc, nx, ny) and in_grid(r + dr, c + dc, nx, ny):
+            im = (r - dr) * nx + (c - dc)
+            ic = r * nx + c
+            ip = (r + dr) * nx + (c + dc)
+            wm = eff_w(inv_mass, held, e, im)
+            wc = eff_w(inv_mass, held, e, ic)
+            wpp = eff_w(inv_mass, held, e, ip)
+            v = x[e, im] - 2.0 * x[e, ic] + x[e, ip]
+            length = wp.length(v)
+            spacing = rest[e, k_rest]
+            alpha = alpha_coef * (spacing * spacing) * (spacing * spacing)
+            den = wm + 4.0 * wc + wpp + alpha
+            if length > EPS and den > 0.0:
+                dl = relaxation * (-length - alpha * lam[e, ic, slot]) / den
+                lam[e, ic, slot] = lam[e, ic, slot] + dl
+                x[e, im] = x[e, im] + v * (wm * dl / length)
+                x[e, ic] = x[e, ic] + v * (-2.0 * wc * dl / length)
+                x[e, ip] = x[e, ip] + v * (wpp * dl / length)
+
+
+@wp.kernel
+def xpbd_gs_contacts_kernel(
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    relaxation: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    x_out: wp.array2d(dtype=wp.vec3),
+):
+    """The pass that follows the colours: self-collision averaged as in the PBD pass, then contact
+    projection (the tail of solve_xpbd_kernel)."""
+    e, i = wp.tid()
+    xi = x[e, i]
+    wi = eff_w(inv_mass, held, e, i)
+    if wi <= 0.0:
+        x_out[e, i] = xi
+        return
+    p = xi
+    if use_self != 0:
+        acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
+                                      self_friction, e, i, xi, wi)
+        if cnt_s > 0.0:
+            p = p + acc_s * (relaxation / wp.max(cnt_s, 1.0))
+    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
+    x_out[e, i] = p
+
+
 @wp.kernel
 def step_sleep_kernel(
     q_start: wp.array2d(dtype=wp.vec3),

@@ -36,6 +36,22 @@ NUM_STENCIL = len(STENCIL)
 NUM_XPBD_STENCIL = 8
 BEND_DIRECTIONS: tuple[tuple[int, int, int], ...] = ((0, 1, 8), (1, 0, 10))
 NUM_XPBD_SLOTS = NUM_XPBD_STENCIL + 3 * len(BEND_DIRECTIONS)
+# The Gauss-Seidel sweep of that XPBD solver (SimConfig.xpbd_sweep = "gauss_seidel") stores each
+# constraint once, with the particle it starts at: (d_row, d_col, stencil entry that enables it (> 0)
+# and holds its rest length, kind 0 distance / 1 bend). A distance constraint joins i and i + d, a
+# bend is centred on i (i - d, i, i + d). The slot's colours are the residues of the owner's column
+# (axis 1) or row (axis 0) modulo ``period``: constraints of one colour share no particle, so a colour
+# is one race-free parallel launch, and the sweep runs the colours in this order.
+XPBD_GS_SLOTS: tuple[tuple[int, int, int, int, int, int], ...] = (
+    # (d_row, d_col, stencil entry, kind, axis, period)
+    (0, 1, 0, 0, 1, 2),
+    (1, 0, 2, 0, 0, 2),
+    (1, 1, 4, 0, 0, 2),
+    (1, -1, 5, 0, 0, 2),
+    (0, 1, 8, 1, 1, 3),
+    (1, 0, 10, 1, 0, 3),
+)
+NUM_XPBD_GS_SLOTS = len(XPBD_GS_SLOTS)
 # Particles this close in the grid (|d_row| <= 2 and |d_col| <= 2) never self-collide: they
 # are held apart by the stencil constraints already (FleX's self-collide filter does the same).
 SELF_COLLISION_FILTER = 2

@@ -77,6 +77,7 @@ def make_state(particle_q, picker_q, inv_mass=1.0, particle_qd=None) -> SimState
 
 
 SOLVERS = ("pbd", "xpbd")
+XPBD_SWEEPS = ("jacobi", "gauss_seidel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +123,10 @@ class SimConfig:
     shear_compliance: (xpbd) the same for the diagonal constraints (m/N)
     bend_compliance:  (xpbd) inverse of the bending stiffness (1/(N m)); each grid-line bend's
                       compliance is this x spacing^3 / the other spacing
+    xpbd_sweep:       (xpbd) how a pass visits the constraints: "jacobi" (all at once, each particle's
+                      mass split over its constraints: kernels.solve_xpbd_kernel) or "gauss_seidel"
+                      (one graph colour at a time, no mass splitting: kernels.xpbd_gs_kernel), which
+                      converges in far fewer passes
     """
 
     dt: float = 0.01
@@ -145,6 +150,7 @@ class SimConfig:
     stretch_compliance: float = 0.01
     shear_compliance: float = 0.01
     bend_compliance: float = 2e4
+    xpbd_sweep: str = "jacobi"
 
     def __post_init__(self):
         for name in ("steps_per_action", "substeps", "iterations", "self_neighbours"):
@@ -152,6 +158,8 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.self_search not in ("grid", "brute"):
             raise ValueError(f"SimConfig.self_search must be 'grid' or 'brute', got {self.self_search!r}")
+        if self.xpbd_sweep not in XPBD_SWEEPS:
+            raise ValueError(f"SimConfig.xpbd_sweep must be one of {XPBD_SWEEPS}, got {self.xpbd_sweep!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"SimConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
         for name in ("stretch_compliance", "shear_compliance", "bend_compliance"):

@@ -16,7 +16,7 @@ import warp as wp
 
 from .. import warp_bridge
 from . import kernels as K
-from .model import NUM_XPBD_SLOTS, Model
+from .model import NUM_XPBD_GS_SLOTS, NUM_XPBD_SLOTS, XPBD_GS_SLOTS, Model
 from .state import SimConfig, SimState, xpbd_coefficients
 
 _A2F = wp.array2d(dtype=float)
@@ -35,7 +35,9 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
     damp = max(0.0, 1.0 - cfg.damping * dt)
     use_self = 1 if cfg.self_collision else 0
     xpbd = cfg.solver == "xpbd"
+    gs = xpbd and cfg.xpbd_sweep == "gauss_seidel"
     a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
+    colours = gs_colours(cfg, nx, ny) if gs else ()
 
     def env_step(
         rest: _A2F, stiffness: _A2F, contact_radius: _A1F, self_radius: _A1F,
@@ -69,7 +71,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         wp.copy(held, held_in)
         if not use_self:
             cand.fill_(-1)
-        if xpbd:
+        if xpbd and not gs:
             wp.launch(K.xpbd_valence_kernel, dim=dims, inputs=[stiffness, nx, ny], outputs=[valence])
         for _ in range(cfg.steps_per_action):
             # PICKERS
@@ -105,7 +107,16 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                 if xpbd:
                     lam.zero_()  # XPBD's multipliers start from zero every substep
                 for _ in range(cfg.iterations):
-                    if xpbd:
+                    if gs:
+                        for launch_dims, args in colours:
+                            wp.launch(K.xpbd_gs_kernel, dim=(num_envs, *launch_dims),
+                                      inputs=[src, inv_mass, held, rest, stiffness, nx, ny, *args], outputs=[lam])
+                        wp.launch(K.xpbd_gs_contacts_kernel, dim=dims,
+                                  inputs=[src, x0, inv_mass, held, cand, self_radius, use_self, cfg.self_friction,
+                                          cfg.relaxation, contact_radius, box_center, box_half, picker_q,
+                                          picker_radius],
+                                  outputs=[dst])
+                    elif xpbd:
                         wp.launch(K.solve_xpbd_kernel, dim=dims,
                                   inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
                                           use_self, cfg.self_friction, nx, ny, cfg.relaxation, a_stretch,
@@ -131,12 +142,30 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
     return warp_bridge.callable_(env_step, num_outputs=19, graph_mode=graph_mode)
 
 
+def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], tuple]]:
+    """The Gauss-Seidel sweep's launches in order: per model.XPBD_GS_SLOTS entry and colour, the
+    launch dims after the env axis and the trailing scalar arguments of kernels.xpbd_gs_kernel
+    (empty colours of a small grid are left out)."""
+    a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
+    out = []
+    for slot, (dr, dc, k, kind, axis, period) in enumerate(XPBD_GS_SLOTS):
+        k_rest = k if kind == 0 else (0 if dc else 2)
+        coef = a_bend if kind == 1 else (a_stretch if k < 4 else a_shear)
+        for residue in range(period):
+            a = ny if axis == 1 else (ny - residue + period - 1) // period
+            b = nx if axis == 0 else (nx - residue + period - 1) // period
+            if a > 0 and b > 0:
+                out.append(((a, b), (slot, dr, dc, k, k_rest, kind, axis, residue, period, cfg.relaxation, coef)))
+    return out
+
+
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
              graph_mode: str | None = None) -> SimState:
     """``cfg.steps_per_action`` simulator steps with one sanitised action [E, P, 4]."""
     e, n, _ = state.particle_q.shape
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
+    gs = cfg.solver == "xpbd" and cfg.xpbd_sweep == "gauss_seidel"
     fn = _step_callable(cfg, model.nx, model.ny, graph_mode or warp_bridge.default_graph_mode())
     # the per-env cell table: 4 cells per particle keeps a flat cloth at its natural cell size
     cells = 4 * n if cfg.self_collision and cfg.self_search == "grid" else 1
@@ -146,8 +175,8 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
             "g_origin": (e,), "g_cell": (e,), "g_dims": (e, 3), "g_count": (e, cells), "g_start": (e, cells),
             "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn),
             "q_start": (e, n) if cfg.step_sleep_speed > 0.0 else (e, 1),
-            "lam": (e, n, NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1),
-            "valence": (e, n) if cfg.solver == "xpbd" else (e, 1)}
+            "lam": ((e, n, NUM_XPBD_GS_SLOTS if gs else NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1)),
+            "valence": (e, n) if cfg.solver == "xpbd" and not gs else (e, 1)}
     out = fn(
         model.rest, model.stiffness, model.contact_radius, model.self_radius,
         model.box_center, model.box_half, model.picker_radius, model.pick_distance,
