@@ -36,6 +36,7 @@ import numpy as np
 from dmfd_jax import provenance, sim
 from dmfd_jax.sim import scripted
 from dmfd_jax.sim.defaults import cloth_config
+from dmfd_jax.sim.state import XPBD_SWEEPS
 
 SIDE = 0.74375  # 120 particles at 0.00625 m
 TABLE = ((0.0, 0.0, 0.0), (0.8, 0.1, 0.8))
@@ -65,39 +66,36 @@ def fold_plan(q: np.ndarray, n: int, cfg: sim.SimConfig) -> tuple[np.ndarray, np
     return start[None], acts[:, None]
 
 
-def solver_config(solver: str, iterations: int, substeps: int = 4) -> sim.SimConfig:
-    """PBD at the given passes and substeps; XPBD at sim.defaults' choice (the same at every grid)."""
+def solver_config(solver: str, iterations: int, substeps: int = 4, resolution: int = 0,
+                  sweep: str = "gauss_seidel") -> sim.SimConfig:
+    """PBD at the given passes and substeps; XPBD at sim.defaults' choice for the resolution and sweep."""
     if solver == "xpbd":
-        return cloth_config(0, solver="xpbd")
+        return cloth_config(resolution, solver="xpbd", sweep=sweep)
     return dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps)
 
 
-def run_hang(n: int, cfg: sim.SimConfig, steps: int) -> tuple[float, float, float]:
-    """The cloth hung by its two top corners 2 m up, vertical and unstretched at the start: the drop (m)
-    of the top edge's midpoint below the corners and of the bottom edge's midpoint below its start,
-    after ``steps`` env steps, and the wall time."""
-    # 2 m up so that no grid reaches the floor. Caveat: XPBD's small substeps move a particle by
-    # ~g dt^2 per substep, near float32's resolution at 2 m (which is coarser than below 1 m, where
-    # the tasks' cloth lives), so this scene understates XPBD's sag at the finest grids
-    model, state = scripted.hanging_cloth(n, SIDE, top=2.0)
+def run_hang(n: int, cfg: sim.SimConfig, steps: int, top: float = 1.0, clip: float = 0.0) -> dict:
+    """The cloth hung by its two top corners ``top`` m up, vertical and unstretched at the start,
+    after ``steps`` env steps: scripted.hang_measures (m) and the wall time."""
+    # top 1 m: XPBD's small substeps move a particle by ~g dt^2 per substep, a few float32 steps at
+    # 2 m (where the spacing of float32 values is twice that below 1 m): rounding there kept the
+    # cloth from settling
+    model, state = scripted.hanging_cloth(n, SIDE, top=top, clip=clip)
     t0 = time.perf_counter()
     final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
-    qf = np.asarray(jax.block_until_ready(final.particle_q))[0].reshape(n, n, 3)
-    q0 = np.asarray(state.particle_q)[0].reshape(n, n, 3)
-    mid = scripted.middle(n)
-    top = float(q0[0, mid, 1].mean() - qf[0, mid, 1].mean())
-    bottom = float(q0[-1, mid, 1].mean() - qf[-1, mid, 1].mean())
-    return top, bottom, time.perf_counter() - t0
+    qf = np.asarray(jax.block_until_ready(final.particle_q))[0]
+    return {**scripted.hang_measures(np.asarray(state.particle_q)[0], qf, n),
+            "seconds": round(time.perf_counter() - t0, 2)}
 
 
 def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None,
-             solver: str = "pbd") -> tuple[np.ndarray, float]:
+             solver: str = "pbd", sweep: str = "gauss_seidel") -> tuple[np.ndarray, float]:
     """Final positions of the four grid corners [4, 3] and the wall time. ``self_radius``
     None: the grid spacing (the default of :func:`sim.cloth_model`)."""
     s = sim.spacing_for(SIDE, n)
     model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
                             picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0))
-    cfg = solver_config(solver, iterations, substeps)
+    cfg = solver_config(solver, iterations, substeps, n, sweep)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
     picker, acts = fold_plan(q[0], n, cfg)
     state = sim.make_state(q, picker[None])
@@ -131,6 +129,15 @@ def main(argv=None) -> int:
     ap.add_argument("--solvers", nargs="+", default=["pbd"], choices=sim.SOLVERS)
     ap.add_argument("--measures", nargs="+", default=["fold"], choices=("fold", "hang"))
     ap.add_argument("--hang-steps", type=int, default=12, help="env steps of the hanging cloth (0.08 s each)")
+    ap.add_argument("--hang-damping", type=float, default=None,
+                    help="viscous damping (1/s) of the hanging cloth; default: the solver's. More damping settles "
+                         "it sooner and leaves its equilibrium as it is")
+    ap.add_argument("--hang-sleep", type=float, default=None,
+                    help="sleep threshold (m/s) of the hanging cloth; default: the solver's. 0: no particle "
+                         "sleeps, so the cloth is not frozen part way through a swing")
+    ap.add_argument("--hang-clips", nargs="+", type=float, default=[0.0],
+                    help="sizes (m) of the clips holding the corners (scripted.hanging_cloth); 0: the corner particle")
+    ap.add_argument("--xpbd-sweep", default="gauss_seidel", choices=XPBD_SWEEPS)
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
     device = provenance.device_name()
@@ -139,42 +146,58 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     records = _Records(out)
     refs = {}
+    sweep = args.xpbd_sweep
+
+    def config(solver: str, n: int, iterations: int) -> sim.SimConfig:
+        return solver_config(solver, iterations, resolution=n, sweep=sweep)
+
+    def solver_fields(solver: str, cfg: sim.SimConfig) -> dict:
+        return {"solver": solver, **({"xpbd_sweep": sweep} if solver == "xpbd" else {}),
+                "iterations": cfg.iterations, "substeps": cfg.substeps}
+
     for solver in args.solvers if "fold" in args.measures else []:
-        ref_it = args.reference_iterations
-        ref, t_ref = run_fold(args.reference, ref_it, self_radius=args.self_radius, solver=solver)
-        refs[solver] = ref
+        ref_cfg = config(solver, args.reference, args.reference_iterations)
+        ref, t_ref = run_fold(args.reference, args.reference_iterations, self_radius=args.self_radius, solver=solver,
+                              sweep=sweep)
+        refs[solver] = (ref, ref_cfg)
         print(f"{solver} reference {args.reference}x{args.reference}: {t_ref:.1f} s")
         print("reference corners (m):\n" + np.array2string(ref, precision=4))
-        records.append({**stamp, "measure": "fold", "solver": solver, "resolution": args.reference,
-                        "iterations": ref_it if solver == "pbd" else solver_config(solver, 0).iterations,
+        records.append({**stamp, "measure": "fold", **solver_fields(solver, ref_cfg), "resolution": args.reference,
                         "reference": True, "corners": ref.tolist(), "seconds": round(t_ref, 2)})
         print(f"{'solver':>6s} {'res':>4s} {'passes':>6s} {'vs':>5s} {'mean corner err (cm)':>21s} {'max (cm)':>9s}")
         for n in args.resolutions:
-            for it in (args.iterations if solver == "pbd" else [solver_config(solver, 0).iterations]):
-                corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver)
+            for it in (args.iterations if solver == "pbd" else [config(solver, n, 0).iterations]):
+                cfg = config(solver, n, it)
+                corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver, sweep=sweep)
                 against = [solver] + (["pbd"] if solver != "pbd" and "pbd" in refs else [])
                 for vs in against:
-                    err = np.linalg.norm(corners - refs[vs], axis=-1)
-                    records.append({**stamp, "measure": "fold", "solver": solver, "resolution": n, "iterations": it,
-                                    "substeps": solver_config(solver, it).substeps,
+                    ref_corners, vs_cfg = refs[vs]
+                    err = np.linalg.norm(corners - ref_corners, axis=-1)
+                    records.append({**stamp, "measure": "fold", **solver_fields(solver, cfg), "resolution": n,
                                     "reference_solver": vs, "reference_resolution": args.reference,
-                                    "reference_iterations": args.reference_iterations if vs == "pbd" else
-                                    solver_config(vs, 0).iterations,
+                                    "reference_iterations": vs_cfg.iterations, "reference_substeps": vs_cfg.substeps,
                                     "self_radius": args.self_radius,
                                     "mean_corner_error_m": float(err.mean()), "max_corner_error_m": float(err.max()),
-                                    "corners": corners.tolist(), "reference_corners": refs[vs].tolist(),
+                                    "corners": corners.tolist(), "reference_corners": ref_corners.tolist(),
                                     "seconds": round(t, 2)})
                     print(f"{solver:>6s} {n:4d} {it:6d} {vs:>5s} {100 * err.mean():21.2f} {100 * err.max():9.2f}",
                           flush=True)
     for solver in args.solvers if "hang" in args.measures else []:
-        for n in sorted(set(args.resolutions) | {args.reference}):
-            cfg = solver_config(solver, args.reference_iterations if n >= args.reference else args.iterations[0])
-            top, bottom, t = run_hang(n, cfg, args.hang_steps)
-            records.append({**stamp, "measure": "hang", "solver": solver, "resolution": n,
-                            "iterations": cfg.iterations, "substeps": cfg.substeps, "env_steps": args.hang_steps,
-                            "top_sag_m": top, "bottom_drop_m": bottom, "seconds": round(t, 2)})
-            print(f"hang {solver} {n}x{n} ({cfg.substeps} substeps x {cfg.iterations} passes): top edge sags "
-                  f"{100 * top:.2f} cm, bottom edge drops {100 * bottom:.2f} cm ({t:.0f} s)", flush=True)
+        for clip in args.hang_clips:
+            for n in sorted(set(args.resolutions) | {args.reference}):
+                cfg = config(solver, n, args.reference_iterations if n >= args.reference else args.iterations[0])
+                if args.hang_damping is not None:
+                    cfg = dataclasses.replace(cfg, damping=args.hang_damping)
+                if args.hang_sleep is not None:
+                    cfg = dataclasses.replace(cfg, sleep_speed=args.hang_sleep)
+                r = run_hang(n, cfg, args.hang_steps, clip=clip)
+                records.append({**stamp, "measure": "hang", **solver_fields(solver, cfg), "resolution": n,
+                                "env_steps": args.hang_steps, "damping": cfg.damping, "sleep_speed": cfg.sleep_speed,
+                                "clip_m": clip, **r})
+                print(f"hang {solver} {n}x{n} clip {clip} m ({cfg.substeps} substeps x {cfg.iterations} passes): "
+                      f"top edge sags {100 * r['top_sag_m']:.3f} cm ({100 * r['inner_sag_m']:.3f} cm below its "
+                      f"inner points), bottom edge drops {100 * r['bottom_drop_m']:.3f} cm ({r['seconds']:.0f} s)",
+                      flush=True)
     print(f"wrote {out}")
     return 0
 

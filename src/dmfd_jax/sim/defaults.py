@@ -6,7 +6,7 @@ coarser grid by default. This is a speed choice, not a fidelity one: PBD's stiff
 resolution, so the 40 x 40 cloth folds stiffer than the reference grid (``experiments/resolution_study.py``
 compares a scripted diagonal fold at both; its target, 1 cm mean corner error, is not met).
 ``cloth_config(n, solver="xpbd")`` selects the opt-in XPBD solver, whose material is set in physical
-units (state.SimConfig); it is not the default: it does not meet that target either yet.
+units (state.SimConfig), with its Gauss-Seidel sweep; ``sweep="jacobi"`` the earlier Jacobi sweep.
 """
 
 from __future__ import annotations
@@ -26,13 +26,29 @@ DEFAULT_CLOTH_ITERATIONS = 10
 # the passes to remove.
 XPBD_SUBSTEPS = 20
 XPBD_ITERATIONS = 2
+# XPBD's Gauss-Seidel sweep: a few passes per substep converge while a substep is shorter than the
+# time a stretch wave of the material takes to cross a grid cell (a CFL number), so the substeps grow
+# in proportion to the particles per side (the cell shrinks), from XPBD_SUBSTEPS at the default grid.
+XPBD_GS_ITERATIONS = 4
 
 
-def cloth_config(resolution: int, iterations: int | None = None, solver: str = "pbd", **overrides) -> SimConfig:
+def xpbd_substeps(resolution: int) -> int:
+    """Gauss-Seidel XPBD's substeps per simulator step for ``resolution`` particles per side (of the
+    diagonal tasks' cloth side; a smaller cloth of the same count has a smaller cell, so it converges
+    less per pass)."""
+    return max(XPBD_SUBSTEPS, -(-XPBD_SUBSTEPS * int(resolution) // DEFAULT_CLOTH_RESOLUTION))
+
+
+def cloth_config(resolution: int, iterations: int | None = None, solver: str = "pbd", sweep: str = "gauss_seidel",
+                 **overrides) -> SimConfig:
     """Solver settings for a cloth of ``resolution`` particles per side. ``solver`` "xpbd": XPBD's
-    substeps and passes (``iterations`` still overrides the passes), whatever the resolution."""
+    substeps and passes (``iterations`` still overrides the passes); ``sweep`` "gauss_seidel" (its
+    substeps grow with the resolution, :func:`xpbd_substeps`) or "jacobi" (the same at every grid)."""
+    if solver == "xpbd" and sweep == "gauss_seidel":
+        return dataclasses.replace(CLOTH_CONFIG, solver="xpbd", xpbd_sweep=sweep, substeps=xpbd_substeps(resolution),
+                                   iterations=iterations or XPBD_GS_ITERATIONS, **overrides)
     if solver == "xpbd":
-        return dataclasses.replace(CLOTH_CONFIG, solver="xpbd", substeps=XPBD_SUBSTEPS,
+        return dataclasses.replace(CLOTH_CONFIG, solver="xpbd", xpbd_sweep=sweep, substeps=XPBD_SUBSTEPS,
                                    iterations=iterations or XPBD_ITERATIONS, **overrides)
     if iterations is None:
         iterations = CLOTH_CONFIG.iterations if resolution >= REFERENCE_CLOTH_RESOLUTION else DEFAULT_CLOTH_ITERATIONS

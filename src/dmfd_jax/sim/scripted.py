@@ -48,19 +48,61 @@ def hold_then_release(num_pickers: int, release_steps: int = 2, rise_steps: int 
     return a
 
 
-def hanging_cloth(n: int, side: float, top: float = 1.0) -> tuple[Model, SimState]:
+def hanging_cloth(n: int, side: float, top: float = 1.0, clip: float = 0.0) -> tuple[Model, SimState]:
     """A square cloth of n x n particles hung by its two top corners at height ``top`` (m),
-    vertical in the xy plane and unstretched at the start; the picker is parked out of reach."""
+    vertical in the xy plane and unstretched at the start; the picker is parked out of reach.
+
+    ``clip`` (m): each corner is held by a clip that pins every particle within ``clip`` of it along
+    both grid axes; 0 pins the corner particle alone. A membrane held at a point is ill-posed: the
+    stretch around the point grows like log(side / spacing), so refining the grid of the same material
+    lets a point-hung cloth sag further without bound. A clip of fixed physical size is the same
+    support at every resolution (keep it at least one spacing of the coarsest grid compared)."""
     s = spacing_for(side, n)
     model = cloth_model(1, n, n, spacing_x=s, spacing_z=s)
     g = flat_grid_positions(n, n, s, s, height=top).reshape(1, n, n, 3)
     g[..., 1] = top - (g[..., 2] - g[..., 2].min())
     g[..., 2] = 0.0
-    w = np.ones((1, n * n), np.float32)
-    w[0, 0] = w[0, n - 1] = 0.0
-    return model, make_state(g.reshape(1, -1, 3), np.array([[[2.0, 2.0, 2.0]]], np.float32), inv_mass=w)
+    k = int(np.floor(clip / s + 1e-6)) + 1  # rows and columns under each clip
+    w = np.ones((1, n, n), np.float32)
+    w[0, :k, :k] = w[0, :k, n - k:] = 0.0
+    return model, make_state(g.reshape(1, -1, 3), np.array([[[2.0, 2.0, 2.0]]], np.float32),
+                             inv_mass=w.reshape(1, -1))
 
 
 def middle(n: int) -> list[int]:
     """The middle index of n (odd), or the two middle ones (even)."""
     return [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+
+
+# the inner reference points of a hanging cloth's top edge, as a fraction of the side from each corner
+HANG_INNER = 0.125
+
+
+def _row_height(row: np.ndarray, frac: float) -> float:
+    """Height (m) of a grid row [n, 3] at ``frac`` of its length from each end (linear between
+    particles), the mean of the two ends."""
+    n = row.shape[0]
+    t = frac * (n - 1)
+    i = min(int(np.floor(t)), n - 2)
+    a = t - i
+    left = (1.0 - a) * row[i, 1] + a * row[i + 1, 1]
+    right = (1.0 - a) * row[n - 1 - i, 1] + a * row[n - 2 - i, 1]
+    return float(0.5 * (left + right))
+
+
+def hang_measures(q0: np.ndarray, qf: np.ndarray, n: int, inner: float = HANG_INNER) -> dict[str, float]:
+    """Sag of a :func:`hanging_cloth` from its start ``q0`` to ``qf`` (positions [n * n, 3]), in m:
+    ``top_sag_m`` the drop of the top edge's middle below the corners, ``inner_sag_m`` its drop below
+    the top edge's points ``inner`` x side in from the corners, ``bottom_drop_m`` the drop of the bottom
+    edge's middle below its start.
+
+    Hung at a point (``clip`` 0), a membrane stretches around the point by a term that grows like
+    log(side / spacing), so even a converged solver's ``top_sag_m`` grows with the grid; away from the
+    corners that term is a rigid drop of the whole cloth, which ``inner_sag_m`` subtracts out."""
+    q0 = np.asarray(q0).reshape(n, n, 3)
+    qf = np.asarray(qf).reshape(n, n, 3)
+    mid = middle(n)
+    return {"top_sag_m": float(q0[0, mid, 1].mean() - qf[0, mid, 1].mean()),
+            "inner_sag_m": float(_row_height(qf[0], inner) - qf[0, mid, 1].mean()),
+            "bottom_drop_m": float(q0[-1, mid, 1].mean() - qf[-1, mid, 1].mean())}
+
