@@ -10,12 +10,18 @@ final positions at a resolution and at the reference resolution (target <= 1 cm)
 against the PBD reference (the reference FleX solver at 120 x 120, 30 passes). ``--measures hang``
 measures the hanging-cloth sag at every resolution (and the reference): the same cloth hung by its
 two top corners, the drop of its top edge's midpoint below them after ``--hang-steps`` env steps
-(target: within 5 % across resolutions). XPBD runs at ``sim.defaults``' substeps and
-iterations whatever ``--iterations`` says.
+(target: within 5 % across resolutions), and its drop below the top edge's inner points
+(``scripted.hang_measures``: the drop below the corner particles grows like log(resolution) for any
+converged solver, since a point-held membrane is singular there). ``--hang-damping`` and
+``--hang-sleep 0`` let the cloth settle to its equilibrium instead of measuring a snapshot of its swing.
+XPBD runs at ``sim.defaults``' substeps and iterations for each resolution (``--xpbd-sweep``) whatever
+``--iterations`` says.
 
     python experiments/resolution_study.py                    # default sweep (PBD)
     python experiments/resolution_study.py --resolutions 30 40 --iterations 10 20
     python experiments/resolution_study.py --solvers pbd xpbd --resolutions 40 --iterations 10 --measures fold hang
+    python experiments/resolution_study.py --solvers xpbd pbd --resolutions 40 60 --iterations 10 --measures hang \
+        --hang-steps 24 --hang-damping 10 --hang-sleep 0 --out experiments/results/resolution_hang_gs_cpu.json
 
 Writes JSON records, each stamped with the commit and the command, to
 experiments/results/resolution_study_<device>.json.
