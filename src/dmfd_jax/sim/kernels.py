@@ -700,9 +700,10 @@ def solve_xpbd_kernel(
 # the result. No mass splitting: each constraint's step uses its particles' own inverse masses, as
 # sequential XPBD does, and the multiplier lambda is stored once, with the constraint's owner. This
 # converges in far fewer passes than Jacobi (whose split masses shrink every correction by the
-# particle's constraint count); with substeps short against the time a stretch wave takes to cross a
-# cell (defaults.xpbd_substeps), a few passes leave a solve error that does not grow with the grid. Self-collision and
-# contacts stay a Jacobi pass after the colours (xpbd_gs_contacts_kernel), as in the other solvers.
+# particle's constraint count); with substeps short against the time a stretch wave takes to cross
+# a cell (defaults.xpbd_substeps), a few passes leave a solve error that does not grow with the grid.
+# Self-collision and contacts stay a Jacobi pass after the colours (xpbd_gs_contacts_kernel), as in
+# the other solvers.
 
 
 @wp.kernel
