@@ -64,3 +64,12 @@ def test_a_config_saved_before_a_new_agent_field_loads_with_its_default():
     check_agent_config(back.agent)
     with pytest.raises(TypeError):  # a field this code does not know is not silently dropped
         config_from_dict({**saved, "agent": {**saved["agent"], "no_such_field": 1}})
+
+
+def test_demo_batch_defaults_to_num_envs_and_is_checked():
+    assert resolve_config(TrainConfig(env="probe", budget="cpu")).demo_batch == CPU_BUDGET["num_envs"]
+    assert resolve_config(TrainConfig(env="probe", budget="paper")).demo_batch == PAPER_LOOP["num_envs"]
+    assert resolve_config(TrainConfig(env="probe", budget="cpu", num_envs=20)).demo_batch == 20
+    assert resolve_config(TrainConfig(env="probe", budget="cpu", demo_batch=40)).demo_batch == 40
+    with pytest.raises(ValueError, match="demo_batch must be > 0"):
+        resolve_config(TrainConfig(env="probe", demo_batch=0))

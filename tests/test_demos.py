@@ -159,3 +159,24 @@ def test_dart_noise_only_while_holding(cache):
     pick = np.arange(env.action_dim) % 4 == 3
     assert not np.allclose(a[1, first[1]:][..., ~pick], b[1, first[1]:][..., ~pick])
     assert set(np.unique(b[..., pick])) <= {-1.0, 1.0}
+
+
+def test_demo_batch_generates_the_demos_that_many_envs_at_a_time():
+    """get_demos with demo_batch != num_envs: the set demos.generate makes on a demo_batch-wide env from the
+    same key (the DART noise spread over that batch), not the training env's batches."""
+    import dataclasses
+
+    from dmfd_jax.training.config import TrainConfig, resolve_config
+    from dmfd_jax.training.inputs import get_demos, make_env, transitions_from_dataset
+
+    c = resolve_config(TrainConfig(env="straighten_rope", budget="cpu", num_envs=2, chunk_env_steps=2,
+                                   demo_episodes=4, demo_batch=4, demo_noise=0.2, demo_noise_holding=False,
+                                   reward_norm=False, horizon=6))
+    env, params = make_env(c.env, c.num_envs, c.obs_mode, c.horizon)
+    got, _ = get_demos(c, env, params, key=jax.random.PRNGKey(5))
+    wide, wide_params = make_env(c.env, 4, c.obs_mode, c.horizon)
+    want = transitions_from_dataset(demos.generate(wide, wide_params, jax.random.PRNGKey(5), 4, noise=0.2))
+    np.testing.assert_array_equal(np.asarray(got.action), np.asarray(want.action))
+    narrow, _ = get_demos(dataclasses.replace(c, demo_batch=2), env, params, key=jax.random.PRNGKey(5))
+    assert np.asarray(narrow.action).shape == np.asarray(got.action).shape
+    assert not np.array_equal(np.asarray(narrow.action), np.asarray(got.action))  # the batch shapes the set

@@ -301,7 +301,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
         demos = None
         if c.use_demos:
             dk = (c.env, c.obs_mode, c.horizon, c.num_envs, c.demo_episodes, c.demos_path, c.seed, c.demo_noise,
-                  c.demo_noise_holding, c.reward_norm)
+                  c.demo_noise_holding, c.demo_batch, c.reward_norm)
             if dk not in demos_cache:
                 log(f"[sweep] demos: {c.demo_episodes} expert episodes of {c.env} ({c.obs_mode})")
                 demos_cache[dk] = get_demos(dataclasses.replace(c, demo_copies=1), env, params)

@@ -69,6 +69,10 @@ class TrainConfig:
     demo_noise: float | None = None
     """DART noise of the generated demos: std of the Gaussian added to the expert's executed picker moves,
     spread from 0 to this over each batch (None: the budget's; the paper's demos are noise-free, 0)."""
+    demo_batch: int | None = None
+    """Envs simulated at once while the demos are generated (None: the budget's, else num_envs). On a threaded
+    CPU simulator a wider batch makes each demo cheaper; demo_noise is spread over each batch, so the batch
+    shapes the demo set too."""
     demo_noise_holding: bool | None = None
     """Put the DART noise (demo_noise) only on the moves of pickers that hold a particle (None: the budget's,
     else off): the grasp stays the expert's, and the demos show the expert pulling the object back into
@@ -126,7 +130,8 @@ class TrainConfig:
 # count, so it continues bit for bit (train() says so in one line when the count differs; the
 # Checkpointer itself can restore onto any mesh).
 RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
-                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes", "gif")
+                    "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes", "demo_batch",
+                    "gif")
 
 
 # The 'cpu' budget: a run that finishes within 15 minutes on a 2-core machine (`make train` there), so the
@@ -198,7 +203,7 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
     fill: dict[str, Any] = {"budget": budget}
     if config.total_env_steps is None:
         fill["total_env_steps"] = b["total_env_steps_image"] if image else b["total_env_steps_state"]
-    for name in ("demo_episodes", "demo_noise", "demo_noise_holding"):
+    for name in ("demo_episodes", "demo_noise", "demo_noise_holding", "demo_batch"):
         if getattr(config, name) is None and name in b:
             fill[name] = b[name]
     # the offline phase and the reward scale come from the demos: only where the method has demos
@@ -247,6 +252,8 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         fill["demo_noise"] = 0.0
     if config.demo_noise_holding is None:
         fill["demo_noise_holding"] = False
+    if config.demo_batch is None:
+        fill["demo_batch"] = config.num_envs if config.num_envs is not None else PAPER_LOOP["num_envs"]
     if config.offline_updates is None:
         fill["offline_updates"] = 0
     if config.reward_norm is None:
@@ -269,7 +276,7 @@ def check_config(c: TrainConfig) -> None:
     if c.total_env_steps <= 0:
         raise ValueError(f"total_env_steps must be > 0, got {c.total_env_steps}")
     for name in ("num_envs", "num_seeds", "chunk_env_steps", "buffer_capacity", "eval_episodes",
-                 "keep_checkpoints", "demo_copies"):
+                 "keep_checkpoints", "demo_copies", "demo_batch"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
     for name in ("eval_every", "checkpoint_every", "crop_pad", "demo_episodes", "random_steps", "offline_updates"):
