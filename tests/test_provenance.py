@@ -38,7 +38,7 @@ def _gpu_run(files_at, evals, final=None):
     (run / "eval.jsonl").write_text("".join(json.dumps(e) + "\n" for e in evals))
     (run / "train.jsonl").write_text("".join(json.dumps({"env_steps": e["env_steps"], "env_steps_per_s": 100.0 + i})
                                              + "\n" for i, e in enumerate(evals)))
-    (files_at / "r.wall.txt").write_text("wall_s 12 commit abc args --x 1\n")
+    (files_at / "r.wall.txt").write_text("wall_s 12 commit abc limit 540 args --x 1\n")
     (files_at / "gpu.txt").write_text("NVIDIA H200\n")
     if final is not None:
         (run / "final_eval.json").write_text(json.dumps(final))
@@ -48,18 +48,21 @@ def _ev(steps, a, b):
     return {"env_steps": steps, "eval_mean": (a + b) / 2, "eval_seed_means": [a, b], "eval_n": 20}
 
 
-def test_collect_learn_keeps_a_run_its_limit_stopped_and_every_attempt(tmp_path):
+def test_collect_learn_keeps_a_run_its_limit_stopped_and_every_redone_step(tmp_path):
     mod = load_script("device/collect_learn")
-    # attempt 1 killed after its first evaluation; attempt 2 started again and got one further
+    # call 1 killed after its first evaluation, before a checkpoint; call 2 started again and got one further
     _gpu_run(tmp_path, [_ev(10, 0.0, 0.2), _ev(10, 0.4, 0.6), _ev(20, 0.1, 0.3)])
+    (tmp_path / "r.demos.json").write_text(json.dumps({"episodes": 7, "noise": 0.08, "generated_s": 3.5}))
     rec = mod.collect(tmp_path, "r", "a note")
     assert rec["complete"] is False and rec["target_env_steps"] == 30 and rec["env_steps"] == 20
     assert rec["per_seed_final_p_hat"] == [0.1, 0.3] and rec["mean"] == 0.2 and rec["min"] == 0.1
-    assert [c["env_steps"] for c in rec["curve"]] == [10, 20]
-    assert rec["earlier_attempts"] == [[{"env_steps": 10, "eval_mean": 0.1, "eval_seed_means": [0.0, 0.2]}]]
+    assert [c["eval_mean"] for c in rec["curve"]] == [0.5, 0.2]  # the redone step's last evaluation
+    assert rec["superseded_evals"] == [{"env_steps": 10, "eval_mean": 0.1, "eval_seed_means": [0.0, 0.2]}]
     assert rec["episodes_per_seed"] == 10 and rec["device"] == "NVIDIA_H200" and rec["note"] == "a note"
-    assert rec["command"].endswith("gpu_learn.sh --x 1") and rec["wall_s"] == 12.0
-    assert rec["train_env_steps_per_s"] == [101.0, 102.0]  # the last attempt's chunks
+    assert rec["command"] == "COMMIT=abc LIMIT=540 NAME=r ENV=cloth_fold_diag OBS=image bash " \
+                             "experiments/device/gpu_learn.sh --x 1" and rec["wall_s"] == 12.0
+    assert (rec["demo_episodes"], rec["demo_noise"], rec["demo_generated_s"]) == (7, 0.08, 3.5)  # the manifest's
+    assert rec["chunk_env_steps_per_s"] == [101.0, 102.0]  # one per step, the last logged
 
 
 def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
@@ -69,7 +72,8 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
              "final_eval": evals[-1]}
     _gpu_run(tmp_path / "done", evals, final)
     rec = mod.collect(tmp_path / "done", "r")
-    assert rec["complete"] is True and rec["mean"] == 0.6 and "earlier_attempts" not in rec and "note" not in rec
+    assert rec["complete"] is True and rec["mean"] == 0.6 and "superseded_evals" not in rec and "note" not in rec
+    assert rec["demo_episodes"] is None  # no manifest and no count in config.json: unknown, not made up
     _gpu_run(tmp_path / "empty", [])
     with pytest.raises(ValueError, match="no evaluation"):
         mod.collect(tmp_path / "empty", "r")

@@ -5,6 +5,8 @@
 # command) DART-noised at 0.08 (the paper's demos are noise-free; experts.py spreads the noise 0..0.08 over
 # each batch of 100 episodes, train.py's own demos over its 50 envs). Extra arguments go to train.py (they win).
 #   COMMIT=<sha> NAME=diag_image_60k [ENV=cloth_fold_diag OBS=image] bash experiments/device/gpu_learn.sh [--reward-norm True ...]
+# (the first run passed --buffer-capacity 250000, below the preset's 600,000 image transitions; the record
+# keeps the capacity)
 # The run folder lives under /tmp (its checkpoint holds the image replay buffer, gigabytes); its logs,
 # curves and final_eval.json are copied to $OUT.
 # A run longer than one command goes over several calls on the same warm machine: the demos are made once
@@ -22,18 +24,21 @@ if [[ -d .devwarp/py ]]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
-DEMO_SET=/tmp/demos/$NAME
+DEMOS=${DEMOS:-2000}
+DEMO_SET=/tmp/demos/${ENV:-cloth_fold_diag}_${OBS:-image}_${DEMOS}_noise0.08  # what the set is, in its name
 if [[ ! -f $DEMO_SET.npz ]]; then  # written under another name and renamed once whole: a kill leaves no set
-  if timeout ${LIMIT:-540} python3 experiments/experts.py --env "${ENV:-cloth_fold_diag}" --obs "${OBS:-image}" \
-      --episodes "${DEMOS:-2000}" --noise 0.08 --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
-    mv "$DEMO_SET.partial.json" "$DEMO_SET.json" && mv "$DEMO_SET.partial.npz" "$DEMO_SET.npz"
+  if ! timeout ${LIMIT:-540} python3 experiments/experts.py --env "${ENV:-cloth_fold_diag}" --obs "${OBS:-image}" \
+      --episodes "$DEMOS" --noise 0.08 --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
+    echo "gpu_learn: the demo set was not made (log: $NAME.demos.log)"; exit 1
   fi
+  mv "$DEMO_SET.partial.json" "$DEMO_SET.json" && mv "$DEMO_SET.partial.npz" "$DEMO_SET.npz"
 fi
+cp "$DEMO_SET.json" "$OUT/$NAME.demos.json"
 left=$(( ${LIMIT:-540} - ($(date +%s) - start) ))
 timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "${ENV:-cloth_fold_diag}" --obs-mode "${OBS:-image}" \
   --algo dmfd --budget paper --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 \
-  --checkpoint-every 10000 --demos-path "$DEMO_SET" --run-dir "$RUN" --no-progress --no-gif "$@" 2>&1 \
-  | tee -a "$OUT/$NAME.log" | tail -n 30
-echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} args $*" | tee "$OUT/$NAME.wall.txt"
+  --checkpoint-every 10000 --demos-path "$DEMO_SET" --demo-episodes "$DEMOS" --demo-noise 0.08 --run-dir "$RUN" \
+  --no-progress --no-gif "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
+echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit ${LIMIT:-540} args $*" | tee "$OUT/$NAME.wall.txt"
 mkdir -p "$OUT/$NAME"
 find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;
