@@ -126,3 +126,28 @@ def test_corrupt_last_checkpoint_changes_nothing_and_names_the_valid_one(uninter
         main(cfg)
     assert "hidden_dim" in capsys.readouterr().err
     assert _snapshot(uninterrupted / "a") == before
+
+
+def test_a_run_saved_before_a_field_was_added_still_resumes(tmp_path):
+    """A checkpoint whose config lacks fields added since (agent.encoder_channels, demo_batch: every run
+    saved before them) is compared in this code's form, so it resumes; a real difference is still refused."""
+    import hashlib
+    import json
+
+    from dmfd_jax.training.checkpoint import MANIFEST, CheckpointError
+    from dmfd_jax.training.config import TrainConfig, config_to_dict, resolve_config
+    from dmfd_jax.training.loop import check_resume
+
+    c = resolve_config(TrainConfig(env="probe", budget="cpu", run_dir=str(tmp_path)))
+    saved = config_to_dict(c)
+    del saved["agent"]["encoder_channels"], saved["demo_batch"]
+    root = tmp_path / "checkpoints" / "8"
+    (root / "config").mkdir(parents=True)
+    data = json.dumps(saved).encode()
+    (root / "config" / "metadata").write_bytes(data)
+    (root / MANIFEST).write_text(json.dumps({"files": {"config/metadata": {
+        "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}}}))
+    assert check_resume(c, str(tmp_path / "checkpoints")).step == 8
+    wider = dataclasses.replace(c, agent=dataclasses.replace(c.agent, encoder_channels=16))
+    with pytest.raises(CheckpointError, match="encoder_channels: saved 32, now 16"):
+        check_resume(wider, str(tmp_path / "checkpoints"))

@@ -178,7 +178,8 @@ def test_gauss_seidel_colours_cover_every_constraint_once_and_share_no_particle(
 
 def test_gauss_seidel_kernels_match_their_twin_colour_by_colour():
     # each launch of the sweep against jax_ops.xpbd_gs_colour on the same input, with a pinned and a
-    # held particle; then the whole pass (colours + self-collision and contacts) against solve_xpbd_gs
+    # held particle; then the whole pass (colours + self-collision and contacts) against solve_xpbd_gs,
+    # the contacts kernel included
     import warp as wp
 
     from dmfd_jax.sim import kernels as K
@@ -217,6 +218,16 @@ def test_gauss_seidel_kernels_match_their_twin_colour_by_colour():
     np.testing.assert_allclose(np.asarray(lj), lam.numpy(), rtol=0, atol=1e-7)
     assert int((np.asarray(cand) >= 0).sum()) > 0, "the folded scene should have self-collision candidates"
     assert float(jnp.max(jnp.abs(xj - xg.reshape(1, -1, 3)))) > 0.0  # self-collision acted
+    # ... and the kernel of that last part, on the colours' output, against the twin's pass
+    f1 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=dev)  # noqa: E731
+    v2 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3, device=dev)  # noqa: E731
+    x_out = wp.zeros_like(x)
+    wp.launch(K.xpbd_gs_contacts_kernel, dim=(1, n * n),
+              inputs=[x, v2(q), args[0], args[1], wp.array(np.asarray(cand, np.int32), dtype=wp.int32, device=dev),
+                      f1(model.self_radius), 1, cfg.self_friction, cfg.relaxation, f1(model.contact_radius),
+                      v2(model.box_center), v2(model.box_half), v2(state.picker_q), f1(model.picker_radius)],
+              outputs=[x_out], device=dev)
+    np.testing.assert_allclose(x_out.numpy(), np.asarray(xj), rtol=0, atol=1e-7)
 
 
 def _energy(model: sim.Model, cfg: sim.SimConfig, q: np.ndarray, qd: np.ndarray) -> float:
@@ -276,4 +287,3 @@ def test_gauss_seidel_hanging_cloth_settles_to_the_same_sag_at_three_resolutions
     assert min(sags) > 0.002, f"the top edge should sag between its corners: {sags}"
     assert max(sags) <= 1.05 * min(sags), f"inner sag (m) at 12, 20, 28 per side: {sags}"
     assert drops[0] < drops[1] < drops[2], f"the point-held drop should grow with the grid: {drops}"
-

@@ -311,14 +311,19 @@ def solve_xpbd(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
             acc = acc + v * (coef * wg * dl / jnp.where(ok, length, 1.0))[..., None]
             new_lam.append(lam[..., slot] + dl)
             slot += 1
-    p = x + acc.reshape(e, n, 3)
+    lam = jnp.stack(new_lam, -1).reshape(e, n, NUM_XPBD_SLOTS)
+    return xpbd_self_and_contacts(model, x + acc.reshape(e, n, 3), x, x0, w, cand, picker_q, cfg), lam
+
+
+def xpbd_self_and_contacts(model: Model, p, x, x0, w, cand, picker_q, cfg: SimConfig):
+    """The tail of both XPBD passes: self-collision measured at the pass's input ``x`` and averaged into
+    ``p``, then contact projection; particles without inverse mass keep ``x``."""
     if cand is not None:
         acc_s, cnt_s = self_collision(model, x, x0, w, cand, cfg, jnp.zeros_like(x), jnp.zeros_like(w))
         p = p + jnp.where((cnt_s > 0.0)[..., None],
                           acc_s * (cfg.relaxation / jnp.maximum(cnt_s, 1.0))[..., None], 0.0)
     p = project_contacts(model, p, x0, picker_q)
-    lam = jnp.stack(new_lam, -1).reshape(e, n, NUM_XPBD_SLOTS)
-    return jnp.where((w > 0.0)[..., None], p, x), lam
+    return jnp.where((w > 0.0)[..., None], p, x)
 
 
 def xpbd_gs_colour(model: Model, xg, wg, lam, slot: int, residue: int, cfg: SimConfig):
@@ -376,13 +381,7 @@ def xpbd_gs_colour(model: Model, xg, wg, lam, slot: int, residue: int, cfg: SimC
 
 def xpbd_gs_contacts(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
     """Mirror of ``xpbd_gs_contacts_kernel``: self-collision averaged, then contact projection."""
-    p = x
-    if cand is not None:
-        acc_s, cnt_s = self_collision(model, x, x0, w, cand, cfg, jnp.zeros_like(x), jnp.zeros_like(w))
-        p = p + jnp.where((cnt_s > 0.0)[..., None],
-                          acc_s * (cfg.relaxation / jnp.maximum(cnt_s, 1.0))[..., None], 0.0)
-    p = project_contacts(model, p, x0, picker_q)
-    return jnp.where((w > 0.0)[..., None], p, x)
+    return xpbd_self_and_contacts(model, x, x, x0, w, cand, picker_q, cfg)
 
 
 def solve_xpbd_gs(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):

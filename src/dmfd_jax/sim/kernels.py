@@ -591,6 +591,39 @@ def xpbd_valence_kernel(stiffness: wp.array2d(dtype=float), nx: int, ny: int, va
     valence[e, i] = xpbd_valence(stiffness, e, r, i - r * nx, nx, ny)
 
 
+@wp.func
+def xpbd_self_and_contacts(
+    p: wp.vec3,
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    relaxation: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    e: int,
+    i: int,
+    xi: wp.vec3,
+    wi: float,
+):
+    """The tail of both XPBD passes (jax_ops.xpbd_self_and_contacts): self-collision measured at the
+    pass's input x and averaged into p, then contact projection."""
+    q = p
+    if use_self != 0:
+        acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
+                                      self_friction, e, i, xi, wi)
+        if cnt_s > 0.0:
+            q = q + acc_s * (relaxation / wp.max(cnt_s, 1.0))
+    return project_contacts(q, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
+
+
 @wp.kernel
 def solve_xpbd_kernel(
     x: wp.array2d(dtype=wp.vec3),
@@ -684,13 +717,9 @@ def solve_xpbd_kernel(
                     lam[e, i, slot] = lam[e, i, slot] + dl
             slot = slot + 1
     p = xi + acc
-    if use_self != 0:
-        acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
-                                      self_friction, e, i, xi, wi)
-        if cnt_s > 0.0:
-            p = p + acc_s * (relaxation / wp.max(cnt_s, 1.0))
-    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
-    x_out[e, i] = p
+    x_out[e, i] = xpbd_self_and_contacts(p, x, x0, inv_mass, held, cand, self_radius, use_self, self_friction,
+                                         relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
+                                         e, i, xi, wi)
 
 
 # --- XPBD, Gauss-Seidel sweep (SimConfig.xpbd_sweep = "gauss_seidel") ---------------------------
@@ -806,13 +835,9 @@ def xpbd_gs_contacts_kernel(
         x_out[e, i] = xi
         return
     p = xi
-    if use_self != 0:
-        acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
-                                      self_friction, e, i, xi, wi)
-        if cnt_s > 0.0:
-            p = p + acc_s * (relaxation / wp.max(cnt_s, 1.0))
-    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
-    x_out[e, i] = p
+    x_out[e, i] = xpbd_self_and_contacts(p, x, x0, inv_mass, held, cand, self_radius, use_self, self_friction,
+                                         relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
+                                         e, i, xi, wi)
 
 
 @wp.kernel

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -141,16 +142,18 @@ class Checkpointer:
         return out[name]
 
     def restore(self, target: Any, step: int | None = None, config: dict | None = None,
-                ignore: tuple[str, ...] = (), sharding: Any = None) -> tuple[Any, dict, int]:
+                ignore: tuple[str, ...] = (), sharding: Any = None,
+                upgrade: Callable[[dict], dict] | None = None) -> tuple[Any, dict, int]:
         """``(state, saved_config, step)``; ``target`` gives the tree structure, shapes and dtypes
         (arrays or ``jax.ShapeDtypeStruct``). With ``config``, fields other than ``ignore`` must match
-        the saved config. ``sharding`` (one :class:`jax.sharding.Sharding` for every leaf, or a pytree
-        of them like ``target``) places the restored arrays, e.g. seeds split over this run's mesh,
-        whatever mesh saved them; None: the target's own shardings, else the first device."""
+        the saved config, read through ``upgrade`` (see :func:`plan_resume`). ``sharding`` (one
+        :class:`jax.sharding.Sharding` for every leaf, or a pytree of them like ``target``) places the
+        restored arrays, e.g. seeds split over this run's mesh, whatever mesh saved them; None: the
+        target's own shardings, else the first device."""
         step = self._resolve_step(step)
         saved = self.read_config(step)
         if config is not None:
-            diff = _config_diff(_json_roundtrip(config), saved, ignore)
+            diff = _config_diff(_json_roundtrip(config), _upgraded(saved, upgrade), ignore)
             if diff:
                 raise CheckpointError(f"checkpoint {self.step_dir(step)} was saved with another config "
                                       f"({'; '.join(diff)}); use another run_dir or --no-resume")
@@ -211,12 +214,22 @@ class ResumePlan(NamedTuple):
     notes: list[str]          # what the user is told
 
 
-def plan_resume(directory: str, config: dict, ignore: tuple[str, ...] = ()) -> ResumePlan:
+def _upgraded(saved: dict, upgrade: Callable[[dict], dict] | None) -> dict:
+    try:
+        return _json_roundtrip(upgrade(saved)) if upgrade is not None else saved
+    except (TypeError, ValueError, KeyError) as err:  # a field this code does not know: a real mismatch
+        raise CheckpointError(f"the checkpoint's config cannot be read by this code: {err}") from None
+
+
+def plan_resume(directory: str, config: dict, ignore: tuple[str, ...] = (),
+                upgrade: Callable[[dict], dict] | None = None) -> ResumePlan:
     """Check the checkpoints of ``directory`` against ``config`` WITHOUT changing anything (no Orbax
     manager is made: making one creates and tidies folders). The newest checkpoint with a manifest
     must verify and match the config; newer ones without a manifest are saves a kill interrupted
     (the manifest is written last): they are skipped. Raises :class:`CheckpointError` in one line
-    naming the problem, the older valid checkpoint if there is one, and the way out."""
+    naming the problem, the older valid checkpoint if there is one, and the way out. ``upgrade`` maps a
+    saved config to this code's form before the comparison (a field added since that run was saved
+    takes the value that keeps the old behaviour, so the run still resumes)."""
     steps = step_dirs(directory)
     incomplete, notes = [], []
     for step in reversed(steps):
@@ -233,7 +246,7 @@ def plan_resume(directory: str, config: dict, ignore: tuple[str, ...] = ()) -> R
                    if older else "no older checkpoint is valid: ")
             raise CheckpointError(f"{err}; {way}or pass --no-resume to start afresh "
                                   "(the old checkpoints are moved aside, not deleted)") from None
-        diff = _config_diff(_json_roundtrip(config), saved, ignore)
+        diff = _config_diff(_json_roundtrip(config), _upgraded(saved, upgrade), ignore)
         if diff:
             raise CheckpointError(f"checkpoint {root} was saved with another config ({'; '.join(diff)}); "
                                   "use another run_dir, or --no-resume to start afresh")

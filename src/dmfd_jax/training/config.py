@@ -72,7 +72,7 @@ class TrainConfig:
     demo_batch: int | None = None
     """Envs simulated at once while the demos are generated (None: the budget's, else num_envs). On a threaded
     CPU simulator a wider batch makes each demo cheaper; demo_noise is spread over each batch, so the batch
-    shapes the demo set too."""
+    shapes the demo set too. The probe test envs make theirs at their own width."""
     demo_noise_holding: bool | None = None
     """Put the DART noise (demo_noise) only on the moves of pickers that hold a particle (None: the budget's,
     else off): the grasp stays the expert's, and the demos show the expert pulling the object back into
@@ -252,8 +252,6 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         fill["demo_noise"] = 0.0
     if config.demo_noise_holding is None:
         fill["demo_noise_holding"] = False
-    if config.demo_batch is None:
-        fill["demo_batch"] = config.num_envs if config.num_envs is not None else PAPER_LOOP["num_envs"]
     if config.offline_updates is None:
         fill["offline_updates"] = 0
     if config.reward_norm is None:
@@ -263,6 +261,8 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
     for name, value in PAPER_LOOP.items():
         if getattr(config, name) is None:
             fill[name] = value
+    if config.demo_batch is None:
+        fill["demo_batch"] = fill.get("num_envs", config.num_envs)
     # the budget's agent values go in after the ALGO preset (the baselines keep their published widths and rates)
     fill["agent"] = resolve_agent_config(config.agent, config.algo, config.env,
                                          budget=budget_values(config).get("agent"))

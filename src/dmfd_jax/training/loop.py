@@ -16,7 +16,7 @@ import numpy as np
 
 from ..stats import describe as episode_stats
 from ..types import Transition
-from .config import RESUMABLE_FIELDS, TrainConfig, config_to_dict, num_chunks
+from .config import RESUMABLE_FIELDS, TrainConfig, config_from_dict, config_to_dict, num_chunks
 from .parallel import put_replicated, put_seeds, resolve_num_devices, seed_sharding
 from .trainer import RunnerState, Trainer, eval_keys, jitted_train, make_train, seed_keys
 
@@ -54,6 +54,12 @@ def _check_resume_devices(saved_cfg: dict, directory: str, c: TrainConfig) -> No
                               "--no-resume")
 
 
+def _upgrade(saved: dict) -> dict:
+    """A checkpoint's config as this code writes one: a field added since the run was saved takes its
+    default (config_from_dict), which keeps the saved run's behaviour, so the comparison sees no change."""
+    return config_to_dict(config_from_dict(saved))
+
+
 def check_resume(config: TrainConfig, directory: str):
     """What a run of ``config`` would resume from in the checkpoint folder ``directory``, checked
     before anything is written (:func:`dmfd_jax.training.checkpoint.plan_resume`: the newest complete
@@ -64,7 +70,7 @@ def check_resume(config: TrainConfig, directory: str):
     if not config.resume:
         return ResumePlan(None, [], [])
     c = dataclasses.replace(config, num_devices=resolve_num_devices(config.num_devices, config.num_seeds))
-    plan = plan_resume(directory, config_to_dict(c), ignore=RESUMABLE_FIELDS + ("num_devices",))
+    plan = plan_resume(directory, config_to_dict(c), ignore=RESUMABLE_FIELDS + ("num_devices",), upgrade=_upgrade)
     if plan.step is not None:
         import os
 
@@ -110,7 +116,7 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
         _check_resume_devices(checkpointer.read_config(), checkpointer.directory, c)
         target = jax.eval_shape(init_v, keys, params, jax.tree.map(_shape_of, demos_arg))
         runner, saved_cfg, step = checkpointer.restore(target, config=config_to_dict(c), sharding=seed_sharding(mesh),
-                                                       ignore=RESUMABLE_FIELDS + ("num_devices",))
+                                                       ignore=RESUMABLE_FIELDS + ("num_devices",), upgrade=_upgrade)
         start_chunk = step // c.chunk_env_steps
         if logger is not None:
             logger.message(f"resumed from checkpoint at env step {step} ({checkpointer.directory})")
