@@ -180,3 +180,5 @@ def test_demo_batch_generates_the_demos_that_many_envs_at_a_time():
     narrow, _ = get_demos(dataclasses.replace(c, demo_batch=2), env, params, key=jax.random.PRNGKey(5))
     assert np.asarray(narrow.action).shape == np.asarray(got.action).shape
     assert not np.array_equal(np.asarray(narrow.action), np.asarray(got.action))  # the batch shapes the set
+    capped, _ = get_demos(dataclasses.replace(c, demo_batch=8), env, params, key=jax.random.PRNGKey(5))
+    np.testing.assert_array_equal(np.asarray(capped.action), np.asarray(got.action))  # no wider than the episodes
