@@ -75,8 +75,10 @@ def test_demo_batch_defaults_to_num_envs_and_is_checked():
         resolve_config(TrainConfig(env="probe", demo_batch=0))
 
 
-def test_the_cloth_tasks_make_their_cpu_demos_in_one_batch():
-    for env in ("cloth_fold", "cloth_fold_diag", "cloth_fold_diag_pinned"):
+def test_cloth_fold_makes_its_cpu_demos_in_one_batch_the_diagonal_tasks_ten_at_a_time():
+    c = resolve_config(TrainConfig(env="cloth_fold", budget="cpu"))
+    assert c.demo_batch == c.demo_episodes > c.num_envs
+    for env in ("cloth_fold_diag", "cloth_fold_diag_pinned"):
         c = resolve_config(TrainConfig(env=env, budget="cpu"))
-        assert c.demo_batch == c.demo_episodes > c.num_envs, env
+        assert c.demo_batch == c.num_envs < c.demo_episodes, env
     assert resolve_config(TrainConfig(env="cloth_fold", budget="cpu", demo_batch=8)).demo_batch == 8  # user wins

@@ -153,12 +153,13 @@ CPU_LEARNING = dict(demo_noise=0.0, offline_updates=2_000, reward_norm=True,
                     agent=dict(obs_norm=True, activation="relu", actor_lr=1e-3, critic_lr=1e-3))
 # The diagonal tasks: 40 noisy demos give the coverage (with 20, one seed in three never grasped); they start
 # from one state and are evaluated with the mean action, so every evaluation episode of a seed is the same
-# episode: 4 of them instead of 10 (each costs as much simulation as a demo on a CPU). The demos are simulated
-# all at once (demo_batch): the threaded CPU simulator makes a wide batch cheaper per episode.
-_CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=40, demo_batch=40,
-                       demo_noise=0.05, offline_updates=10_000, eval_every=0, eval_episodes=4)
+# episode: 4 of them instead of 10 (each costs as much simulation as a demo on a CPU). Made 10 at a time: the
+# noise spread over 10 envs keeps four clean episodes of the one start (all 40 at once, with one, lost a seed).
+_CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=40, demo_noise=0.05,
+                       offline_updates=10_000, eval_every=0, eval_episodes=4)
 # Cloth Fold: the same recipe; its starts are random (size, rotation), so all 10 evaluation episodes count, and
-# 64 demos made at once cost less wall clock than 40 made 10 at a time.
+# its demos are made all at once (demo_batch): the threaded CPU simulator makes a wide batch cheaper per
+# episode, so 64 demos cost less wall clock than 40 made 10 at a time.
 _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=64, demo_batch=64)
 # Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
 # the policy's approach generalises only from many demos; DART noise on the holding pickers alone shows the expert
