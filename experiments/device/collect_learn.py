@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from dmfd_jax.provenance import merge_record
+from dmfd_jax.sweeps.plots import read_jsonl
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "experiments" / "results" / "learning_gpu.json"
@@ -41,14 +42,10 @@ def _point(c: dict) -> dict:
     return {"env_steps": c["env_steps"], "eval_mean": c["eval_mean"], "eval_seed_means": c.get("eval_seed_means")}
 
 
-def _jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-
-
 def collect(files_at: Path, name: str, note: str = "") -> dict:
     run = files_at / name
     cfg = json.loads((run / "config.json").read_text())
-    curve, superseded = by_step(_jsonl(run / "eval.jsonl"))
+    curve, superseded = by_step(read_jsonl(str(run / "eval.jsonl")))
     complete = (run / "final_eval.json").exists()
     if complete:
         final = json.loads((run / "final_eval.json").read_text())
@@ -81,7 +78,7 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
         rec["demo_generated_s"] = demo["generated_s"]
     # each chunk's env steps per second of wall clock (from the end of the chunk before: the first chunk's
     # includes compiling, later ones the evaluation between chunks)
-    chunks, _ = by_step(_jsonl(run / "train.jsonl"))
+    chunks, _ = by_step(read_jsonl(str(run / "train.jsonl")))
     if chunks:
         rec["chunk_env_steps_per_s"] = [round(c["env_steps_per_s"], 1) for c in chunks if "env_steps_per_s" in c]
     if superseded:

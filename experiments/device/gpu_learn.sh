@@ -17,28 +17,27 @@ set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-NAME=${NAME:-diag_image_60k}
+NAME=${NAME:-diag_image_60k} ENV=${ENV:-cloth_fold_diag} OBS=${OBS:-image} DEMOS=${DEMOS:-2000} LIMIT=${LIMIT:-540}
 RUN=/tmp/runs/$NAME
 if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
-DEMOS=${DEMOS:-2000}
-DEMO_SET=/tmp/demos/${ENV:-cloth_fold_diag}_${OBS:-image}_${DEMOS}_noise0.08  # what the set is, in its name
+DEMO_SET=/tmp/demos/${ENV}_${OBS}_${DEMOS}_noise0.08  # what the set is, in its name
 if [[ ! -f $DEMO_SET.npz ]]; then  # written under another name and renamed once whole: a kill leaves no set
-  if ! timeout ${LIMIT:-540} python3 experiments/experts.py --env "${ENV:-cloth_fold_diag}" --obs "${OBS:-image}" \
+  if ! timeout "$LIMIT" python3 experiments/experts.py --env "$ENV" --obs "$OBS" \
       --episodes "$DEMOS" --noise 0.08 --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
     echo "gpu_learn: the demo set was not made (log: $NAME.demos.log)"; exit 1
   fi
   mv "$DEMO_SET.partial.json" "$DEMO_SET.json" && mv "$DEMO_SET.partial.npz" "$DEMO_SET.npz"
 fi
 cp "$DEMO_SET.json" "$OUT/$NAME.demos.json"
-left=$(( ${LIMIT:-540} - ($(date +%s) - start) ))
-timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "${ENV:-cloth_fold_diag}" --obs-mode "${OBS:-image}" \
+left=$(( LIMIT - ($(date +%s) - start) ))
+timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "$ENV" --obs-mode "$OBS" \
   --algo dmfd --budget paper --num-seeds 3 --total-env-steps 60000 --chunk-env-steps 10000 --eval-every 10000 \
   --checkpoint-every 10000 --demos-path "$DEMO_SET" --demo-episodes "$DEMOS" --demo-noise 0.08 --run-dir "$RUN" \
   --no-progress --no-gif "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
-echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit ${LIMIT:-540} args $*" | tee "$OUT/$NAME.wall.txt"
+echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit $LIMIT args $*" | tee "$OUT/$NAME.wall.txt"
 mkdir -p "$OUT/$NAME"
 find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;

@@ -316,7 +316,8 @@ def solve_xpbd(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
 
 
 def xpbd_self_and_contacts(model: Model, p, x, x0, w, cand, picker_q, cfg: SimConfig):
-    """The tail of both XPBD passes: self-collision measured at the pass's input ``x`` and averaged into
+    """The tail of both XPBD passes (the Jacobi pass's own; xpbd_gs_contacts_kernel's after the colours):
+    self-collision measured at the pass's input ``x`` and averaged into
     ``p``, then contact projection; particles without inverse mass keep ``x``."""
     if cand is not None:
         acc_s, cnt_s = self_collision(model, x, x0, w, cand, cfg, jnp.zeros_like(x), jnp.zeros_like(w))
@@ -379,15 +380,11 @@ def xpbd_gs_colour(model: Model, xg, wg, lam, slot: int, residue: int, cfg: SimC
     return xg, lam
 
 
-def xpbd_gs_contacts(model: Model, x, x0, w, cand, picker_q, cfg: SimConfig):
-    """Mirror of ``xpbd_gs_contacts_kernel``: self-collision averaged, then contact projection."""
-    return xpbd_self_and_contacts(model, x, x, x0, w, cand, picker_q, cfg)
-
-
 def solve_xpbd_gs(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
     """One Gauss-Seidel pass of XPBD (warp_ops' launch order): every colour of every slot of
-    model.XPBD_GS_SLOTS in turn, then :func:`xpbd_gs_contacts`. ``lam`` [E, N, NUM_XPBD_GS_SLOTS]:
-    each constraint's multiplier, kept with its owner; returns the new positions and multipliers."""
+    model.XPBD_GS_SLOTS in turn, then :func:`xpbd_self_and_contacts` (``xpbd_gs_contacts_kernel``). ``lam``
+    [E, N, NUM_XPBD_GS_SLOTS]: each constraint's multiplier, kept with its owner; returns the new positions and
+    multipliers."""
     e, n, _ = x.shape
     ny, nx = model.ny, model.nx
     xg = x.reshape(e, ny, nx, 3)
@@ -396,7 +393,8 @@ def solve_xpbd_gs(model: Model, x, x0, w, lam, cand, picker_q, cfg: SimConfig):
     for slot, (_, _, _, _, axis, period) in enumerate(XPBD_GS_SLOTS):
         for residue in range(min(period, ny if axis == 0 else nx)):
             xg, lg = xpbd_gs_colour(model, xg, wg, lg, slot, residue, cfg)
-    x = xpbd_gs_contacts(model, xg.reshape(e, n, 3), x0, w, cand, picker_q, cfg)
+    xg = xg.reshape(e, n, 3)
+    x = xpbd_self_and_contacts(model, xg, xg, x0, w, cand, picker_q, cfg)
     return x, lg.reshape(e, n, NUM_XPBD_GS_SLOTS)
 
 

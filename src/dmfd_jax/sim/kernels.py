@@ -834,8 +834,7 @@ def xpbd_gs_contacts_kernel(
     if wi <= 0.0:
         x_out[e, i] = xi
         return
-    p = xi
-    x_out[e, i] = xpbd_self_and_contacts(p, x, x0, inv_mass, held, cand, self_radius, use_self, self_friction,
+    x_out[e, i] = xpbd_self_and_contacts(xi, x, x0, inv_mass, held, cand, self_radius, use_self, self_friction,
                                          relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
                                          e, i, xi, wi)
 

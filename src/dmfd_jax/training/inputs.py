@@ -99,11 +99,11 @@ def get_demos(config: TrainConfig, env, params, key=None):
     if config.demos_path:
         data = demos_lib.load(config.demos_path, env=env)
     else:
-        gen_env, gen_params = env, params
-        if config.demo_batch is not None and config.demo_batch != env.num_envs:  # a width of its own, no wider
-            width = min(config.demo_batch, max(config.demo_episodes, 1))  # than the episodes it makes
-            gen_env, gen_params = make_env(config.env, width, config.obs_mode, config.horizon)
-        data = demos_lib.generate(gen_env, gen_params, key, max(config.demo_episodes, 1), noise=config.demo_noise,
+        episodes = max(config.demo_episodes, 1)
+        gen_env = env  # the params (bank, reward scale) do not depend on the width
+        if config.demo_batch is not None and config.demo_batch != env.num_envs:  # no wider than the episodes
+            gen_env = dataclasses.replace(env, num_envs=min(config.demo_batch, episodes))
+        data = demos_lib.generate(gen_env, params, key, episodes, noise=config.demo_noise,
                                   noise_holding=config.demo_noise_holding)
     demos = transitions_from_dataset(data)
     check_demos(demos, env, config.demos_path or "generated demos")
