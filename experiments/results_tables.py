@@ -40,13 +40,15 @@ def learning() -> str:
 
 
 def learning_gpu() -> str:
-    rows = ["| env | obs | algo | budget | seeds × episodes | per-seed p̂(H) | mean | env steps | demos | device "
-            "| commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| env | obs | algo | budget | seeds × episodes | per-seed p̂(H) | mean | random | expert | env steps "
+            "| demos | device | commit |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in _load("learning_gpu.json"):
         seeds = ", ".join(f"{x:.3f}" for x in r["per_seed_final_p_hat"])
         done = f"{r['env_steps']:,}" + ("" if r.get("complete", True) else f" (of {r['target_env_steps']:,})")
         rows.append(f"| {r['env']} | {r['obs_mode']} | {r['algo']} | {r['budget']} | {r['seeds']} × "
-                    f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** | {done} | {r['demo_episodes']:,} "
+                    f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** "
+                    f"| {r.get('random_p_hat', float('nan')):.3f} | {r.get('expert_p_hat', float('nan')):.3f} "
+                    f"| {done} | {r['demo_episodes']:,} "
                     f"(noise {r['demo_noise']}) | {r['device']} | {r['commit']} |")
     return "\n".join(rows)
 

@@ -1,6 +1,9 @@
 """Merge a GPU learning run that gpu_learn.sh brought back into experiments/results/learning_gpu.json.
 
-    python experiments/device/collect_learn.py FILES_AT NAME [NOTE]   # FILES_AT: the run's files folder
+    python experiments/device/collect_learn.py FILES_AT NAME [NOTE] [--baselines]   # FILES_AT: the run's files folder
+
+--baselines measures uniform random actions and the expert on the same evaluation protocol (this machine's
+backend; learning_check.baselines), so the record stands beside them as the CPU table's rows do.
 
 Reads NAME/final_eval.json, NAME/config.json and NAME/eval.jsonl (the learning curve), NAME.wall.txt
 (the last call's wall clock, commit, limit, extra arguments), gpu.txt (the card), NAME.demos.json (the
@@ -92,12 +95,27 @@ def merge(rec: dict) -> None:
     merge_record(RESULTS, rec, ("env", "obs_mode", "algo", "env_steps", "device"), sort=True)
 
 
+def add_baselines(rec: dict) -> dict:
+    """``rec`` with random_p_hat / expert_p_hat over its episodes per seed (learning_check.baselines)."""
+    import importlib.util
+
+    import jax
+
+    spec = importlib.util.spec_from_file_location("learning_check", ROOT / "experiments" / "learning_check.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return {**rec, **mod.baselines(rec["env"], rec["episodes_per_seed"]), "baselines_device": jax.default_backend()}
+
+
 if __name__ == "__main__":
-    if len(sys.argv) not in (3, 4):
+    args = [a for a in sys.argv[1:] if a != "--baselines"]
+    if len(args) not in (2, 3):
         sys.exit(__doc__)
     try:
-        r = collect(Path(sys.argv[1]), sys.argv[2], sys.argv[3] if len(sys.argv) == 4 else "")
+        r = collect(Path(args[0]), args[1], args[2] if len(args) == 3 else "")
     except (OSError, KeyError, ValueError, IndexError) as err:  # a missing or partial run folder
-        sys.exit(f"error: {sys.argv[1]}/{sys.argv[2]} is not a gpu_learn.sh run folder: {err!r}")
+        sys.exit(f"error: {args[0]}/{args[1]} is not a gpu_learn.sh run folder: {err!r}")
+    if "--baselines" in sys.argv:
+        r = add_baselines(r)
     merge(r)
     print(json.dumps({k: v for k, v in r.items() if k not in ("curve", "superseded_evals")}, indent=1))
