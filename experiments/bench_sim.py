@@ -14,6 +14,7 @@ env_steps_per_s, ...} to experiments/results/bench_sim_<device>.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmfd_jax import sim
-from dmfd_jax.provenance import device_name
+from dmfd_jax.provenance import command, commit, device_name
 from dmfd_jax.sim.defaults import DEFAULT_CLOTH_RESOLUTION, cloth_config
 
 SIDE = 0.74375  # 120 particles at 0.00625 m
@@ -98,6 +99,8 @@ def main(argv=None) -> int:
                     help="batch sizes for the 120x120 reference resolution (default: 1 64 on a GPU, 1 on the CPU)")
     ap.add_argument("--backends", nargs="+", default=["warp", "jax"], choices=list(sim.BACKENDS))
     ap.add_argument("--resolution", type=int, default=DEFAULT_CLOTH_RESOLUTION)
+    ap.add_argument("--grid-blocks", nargs="+", type=int, default=None,
+                    help="cloth, warp: time each SimConfig.grid_block side by side (e.g. 0 256; default: the config's)")
     ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=str, default=None)
@@ -116,24 +119,26 @@ def main(argv=None) -> int:
     for task in args.tasks:
         res = 41 if task == "rope" else (120 if task == "cloth_reference" else args.resolution)
         for batch in (ref_batches if task == "cloth_reference" else batches):
-            for backend in args.backends:
+            runs = [(b, g) for b in args.backends
+                    for g in (args.grid_blocks if b == "warp" and task != "rope" and args.grid_blocks else [None])]
+            for backend, grid_block in runs:
                 if backend == "jax" and not jax_twin_fits(task, batch, res):
                     print(f"{task:16s} {res:5d} {batch:6d} {backend:>7s} {'skipped (memory)':>14s}", flush=True)
                     continue
-                if task == "rope":
-                    scene = rope_scene(batch, res)
-                else:
-                    scene = cloth_scene(batch, res)
-                rate = time_steps(*scene, backend, min_time, args.repeats)
+                model, state, action, cfg = rope_scene(batch, res) if task == "rope" else cloth_scene(batch, res)
+                if grid_block is not None:
+                    cfg = dataclasses.replace(cfg, grid_block=grid_block)
+                rate = time_steps(model, state, action, cfg, backend, min_time, args.repeats)
                 rec = {"device": dev, "task": "rope" if task == "rope" else "cloth",
                        "resolution": res, "batch": batch, "backend": backend,
                        "env_steps_per_s": round(rate, 2),
-                       "substeps": scene[3].substeps, "iterations": scene[3].iterations,
-                       "self_collision": scene[3].self_collision,
+                       "substeps": cfg.substeps, "iterations": cfg.iterations,
+                       "self_collision": cfg.self_collision, "grid_block": cfg.grid_block,
                        "graph_mode": os.environ.get("DMFD_WARP_GRAPH_MODE", "default"),
-                       "jax": jax.__version__}
+                       "jax": jax.__version__, "commit": commit(), "command": command(argv)}
                 records.append(rec)
-                print(f"{task:16s} {res:5d} {batch:6d} {backend:>7s} {rate:14.1f}", flush=True)
+                label = backend if grid_block is None else f"{backend}/{grid_block}"
+                print(f"{task:16s} {res:5d} {batch:6d} {label:>7s} {rate:14.1f}", flush=True)
                 out.write_text(json.dumps(records, indent=1) + "\n")  # after each record: a cut-off run keeps its rows
     print(f"wrote {out}")
     return 0

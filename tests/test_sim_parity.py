@@ -110,3 +110,72 @@ def test_grid_and_brute_force_self_collision_search_agree():
     _, tg = sim.rollout(model, state, acts, grid)
     _, tb = sim.rollout(model, state, acts, brute)
     np.testing.assert_array_equal(np.asarray(tg), np.asarray(tb))
+
+
+def _grid_passes(device: str, block: int):
+    """The grid's per-env passes (bounding box + cell sizes, cell scan) on random inputs, serial
+    (block 0) or one thread block per env."""
+    import warp as wp
+
+    from dmfd_jax import warp_bridge
+    from dmfd_jax.sim import kernels as K
+    from dmfd_jax.sim.warp_ops import grid_launch
+
+    warp_bridge.init()
+    rng = np.random.default_rng(1)
+    e, n, cells = 3, 777, 2049  # neither a multiple of the block
+    q = wp.array(rng.uniform(-0.3, 0.3, (e, n, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    radius = wp.array(np.asarray([0.01, 0.02, 0.2], np.float32), device=device)  # the last one grows its cells
+    count = wp.array(rng.integers(0, 5, (e, cells)).astype(np.int32), device=device)
+    origin, cell = wp.zeros(e, dtype=wp.vec3, device=device), wp.zeros(e, dtype=float, device=device)
+    dims, start = wp.zeros((e, 3), dtype=wp.int32, device=device), wp.zeros((e, cells), dtype=wp.int32, device=device)
+    grid_launch(K.grid_setup_kernel, K.grid_setup_block_kernel, e, [q, radius, 0.01, 64], [origin, cell, dims], block)
+    grid_launch(K.grid_scan_kernel, K.grid_scan_block_kernel, e, [count], [start], block)
+    if block > 0 and device == "cpu":  # grid_launch keeps the CPU on the loops: launch the block kernels directly
+        wp.launch_tiled(K.grid_setup_block_kernel, dim=[e], inputs=[q, radius, 0.01, 64],
+                        outputs=[origin, cell, dims], block_dim=block, device=device)
+        wp.launch_tiled(K.grid_scan_block_kernel, dim=[e], inputs=[count], outputs=[start], block_dim=block,
+                        device=device)
+    qn, cn = q.numpy(), count.numpy()
+    return [x.numpy() for x in (origin, cell, dims, start)], (qn, cn)
+
+
+def _check_grid_passes(device: str, block: int):
+    (origin, cell, dims, start), (q, count) = _grid_passes(device, block)
+    # independent of both kernels: numpy's box, exclusive cumsum, and the cell rule (>= radius, <= 64 cells)
+    np.testing.assert_array_equal(origin, q.min(axis=1))
+    np.testing.assert_array_equal(start, np.cumsum(count, axis=1) - count)
+    ext = q.max(axis=1) - q.min(axis=1)
+    for k, r in enumerate([0.02, 0.03, 0.21]):
+        assert cell[k] >= r - 1e-7 and np.prod(dims[k]) <= 64, (cell[k], dims[k])
+        np.testing.assert_array_equal(dims[k], (ext[k] / cell[k]).astype(np.int32) + 1)
+    serial = _grid_passes(device, 0)[0]
+    for a, b in zip((origin, cell, dims, start), serial, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_grid_block_kernels_match_the_loops_on_cpu():
+    # on the CPU a block is one thread: this checks the block kernels' logic against numpy and the loops
+    _check_grid_passes("cpu", 64)
+
+
+@pytest.mark.gpu
+def test_grid_block_kernels_match_the_loops_on_gpu():
+    # many threads per env: the tile reductions and the chunked scan against numpy and the one-thread loops
+    _check_grid_passes("cuda:0", 256)
+    _check_grid_passes("cuda:0", 96)
+
+
+@pytest.mark.gpu
+def test_grid_and_brute_force_search_agree_on_gpu():
+    import jax
+
+    gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
+    model, state = scenes.folded_cloth(num_envs=2)
+    acts = jnp.asarray(scenes.actions(2, 2, 1, (0.1, 0.2, 0.0, 1.0)))
+    model, state, acts = jax.device_put((model, state, acts), gpu)
+    out = [np.asarray(sim.rollout(model, state, acts, dataclasses.replace(scenes.TEST_CLOTH, **kw))[1])
+           for kw in (dict(self_search="grid", grid_block=256), dict(self_search="grid", grid_block=0),
+                      dict(self_search="brute"))]
+    np.testing.assert_array_equal(out[0], out[2])
+    np.testing.assert_array_equal(out[1], out[2])

@@ -4,6 +4,7 @@
 # Pure-Python wheels the machine lacks (tyro, tensorboardX), carried in .devwarp/py, are unpacked into /tmp/site.
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export DMFD_COMMIT=${COMMIT:-unknown}  # the machine gets the tree without .git (provenance.commit)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done

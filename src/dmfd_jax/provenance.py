@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,14 +14,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def commit() -> str:
     """Short hash of HEAD, ``+dirty`` when tracked files differ from it; ``unknown`` outside a git checkout
-    (the GPU machine receives a copy of the tree without .git: pass the commit in there)."""
+    (the GPU machine receives a copy of the tree without .git: pass the commit in there, as DMFD_COMMIT)."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+        return os.environ.get("DMFD_COMMIT", "unknown")
     return head + ("+dirty" if dirty else "")
 
 

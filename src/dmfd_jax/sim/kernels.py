@@ -208,6 +208,28 @@ def candidates_kernel(
 # makes the resulting list independent of it.
 
 
+@wp.func
+def grid_fit(lo: wp.vec3, hi: wp.vec3, h0: float, num_cells: int, e: int, origin: wp.array(dtype=wp.vec3),
+             cell: wp.array(dtype=float), dims: wp.array2d(dtype=wp.int32)):
+    """Env e's grid over the box [lo, hi]: cells of at least h0, grown until at most num_cells."""
+    h = float(h0)
+    ext = hi - lo
+    nxc = int(ext[0] / h) + 1
+    nyc = int(ext[1] / h) + 1
+    nzc = int(ext[2] / h) + 1
+    # too many cells for the table: grow the cells (still >= the search radius)
+    while nxc * nyc * nzc > num_cells:
+        h = h * 1.25
+        nxc = int(ext[0] / h) + 1
+        nyc = int(ext[1] / h) + 1
+        nzc = int(ext[2] / h) + 1
+    origin[e] = lo
+    cell[e] = h
+    dims[e, 0] = nxc
+    dims[e, 1] = nyc
+    dims[e, 2] = nzc
+
+
 @wp.kernel
 def grid_setup_kernel(
     q: wp.array2d(dtype=wp.vec3),
@@ -224,22 +246,7 @@ def grid_setup_kernel(
     for j in range(1, q.shape[1]):
         lo = wp.min(lo, q[e, j])
         hi = wp.max(hi, q[e, j])
-    h = self_radius[e] + margin
-    ext = hi - lo
-    nxc = int(ext[0] / h) + 1
-    nyc = int(ext[1] / h) + 1
-    nzc = int(ext[2] / h) + 1
-    # too many cells for the table: grow the cells (still >= the search radius)
-    while nxc * nyc * nzc > num_cells:
-        h = h * 1.25
-        nxc = int(ext[0] / h) + 1
-        nyc = int(ext[1] / h) + 1
-        nzc = int(ext[2] / h) + 1
-    origin[e] = lo
-    cell[e] = h
-    dims[e, 0] = nxc
-    dims[e, 1] = nyc
-    dims[e, 2] = nzc
+    grid_fit(lo, hi, self_radius[e] + margin, num_cells, e, origin, cell, dims)
 
 
 @wp.func
@@ -274,6 +281,55 @@ def grid_scan_kernel(count: wp.array2d(dtype=wp.int32), start: wp.array2d(dtype=
     for c in range(count.shape[1]):
         start[e, c] = total
         total = total + count[e, c]
+
+
+# --- the same two per-env steps with one thread block per env (CUDA; warp_ops.grid_launches) ------
+# grid_setup and grid_scan loop over a whole env in one thread (N particles, 4 N cells): on a GPU
+# that is thousands of dependent memory reads per simulator step, which at small batches costs more
+# than every other kernel of the step together. Here the block's threads split the loop and combine
+# their parts with tile reductions and a tile scan. Same results: min / max and integer sums do not
+# depend on the order. On the CPU a block is one thread (Warp's CPU tile semantics), i.e. the loops
+# above.
+
+
+@wp.kernel
+def grid_setup_block_kernel(
+    q: wp.array2d(dtype=wp.vec3),
+    self_radius: wp.array(dtype=float),
+    margin: float,
+    num_cells: int,
+    origin: wp.array(dtype=wp.vec3),
+    cell: wp.array(dtype=float),
+    dims: wp.array2d(dtype=wp.int32),
+):
+    e, lane = wp.tid()
+    lo = q[e, 0]
+    hi = q[e, 0]
+    for j in range(lane, q.shape[1], wp.block_dim()):
+        lo = wp.min(lo, q[e, j])
+        hi = wp.max(hi, q[e, j])
+    lo = wp.tile_extract(wp.tile_reduce(wp.min, wp.tile(lo, preserve_type=True)), 0)
+    hi = wp.tile_extract(wp.tile_reduce(wp.max, wp.tile(hi, preserve_type=True)), 0)
+    if lane == 0:
+        grid_fit(lo, hi, self_radius[e] + margin, num_cells, e, origin, cell, dims)
+
+
+@wp.kernel
+def grid_scan_block_kernel(count: wp.array2d(dtype=wp.int32), start: wp.array2d(dtype=wp.int32)):
+    e, lane = wp.tid()
+    width = wp.block_dim()
+    n = count.shape[1]
+    total = int(0)
+    for base in range(0, n, width):  # the same trip count in every thread: all reach the tile ops
+        c = base + lane
+        v = int(0)
+        if c < n:
+            v = count[e, c]
+        t = wp.tile(v)
+        before = wp.untile(wp.tile_scan_exclusive(t))
+        if c < n:
+            start[e, c] = total + before
+        total = total + wp.tile_extract(wp.tile_sum(t), 0)
 
 
 @wp.kernel

@@ -111,6 +111,10 @@ class SimConfig:
                       diagonal expert still lays its corner flat (chosen by one-episode CPU checks)
     self_search:      how Warp builds that list: "grid" (a uniform grid per env, O(N)) or
                       "brute" (all pairs, O(N^2)); both give the same list
+    grid_block:       threads per env of the grid's two per-env passes (bounding box, cell scan)
+                      on a GPU (kernels.grid_setup_block_kernel); 0: one thread each, the plain
+                      loops the CPU runs. Same list either way. 0 until the block kernels have run on
+                      a GPU (tests/test_sim_parity.py's gpu tests, experiments/bench_sim.py --grid-blocks)
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
@@ -145,6 +149,7 @@ class SimConfig:
     self_margin: float = 0.01
     self_friction: float = 0.3
     self_search: str = "grid"
+    grid_block: int = 0
     solver: str = "pbd"
     density: float = 0.2
     stretch_compliance: float = 0.01
@@ -156,6 +161,8 @@ class SimConfig:
         for name in ("steps_per_action", "substeps", "iterations", "self_neighbours"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= int(self.grid_block) <= 1024:
+            raise ValueError(f"SimConfig.grid_block must be in 0..1024 (threads per block), got {self.grid_block}")
         if self.self_search not in ("grid", "brute"):
             raise ValueError(f"SimConfig.self_search must be 'grid' or 'brute', got {self.self_search!r}")
         if self.xpbd_sweep not in XPBD_SWEEPS:

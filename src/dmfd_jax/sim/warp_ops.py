@@ -84,13 +84,14 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                 wp.launch(K.candidates_kernel, dim=dims,
                           inputs=[q, self_radius, cfg.self_margin, nx], outputs=[cand, cand_d])
             elif use_self:
-                wp.launch(K.grid_setup_kernel, dim=num_envs,
-                          inputs=[q, self_radius, cfg.self_margin, g_count.shape[1]],
-                          outputs=[g_origin, g_cell, g_dims])
+                grid_launch(K.grid_setup_kernel, K.grid_setup_block_kernel, num_envs,
+                            [q, self_radius, cfg.self_margin, g_count.shape[1]], [g_origin, g_cell, g_dims],
+                            cfg.grid_block)
                 g_count.zero_()
                 wp.launch(K.grid_count_kernel, dim=dims, inputs=[q, g_origin, g_cell, g_dims],
                           outputs=[g_count, g_pcell, g_slot])
-                wp.launch(K.grid_scan_kernel, dim=num_envs, inputs=[g_count], outputs=[g_start])
+                grid_launch(K.grid_scan_kernel, K.grid_scan_block_kernel, num_envs, [g_count], [g_start],
+                            cfg.grid_block)
                 wp.launch(K.grid_scatter_kernel, dim=dims, inputs=[g_pcell, g_slot, g_start], outputs=[g_order])
                 wp.launch(K.grid_candidates_kernel, dim=dims,
                           inputs=[q, self_radius, cfg.self_margin, nx, g_origin, g_cell, g_dims, g_count,
@@ -140,6 +141,16 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                           inputs=[q_start, inv_mass, held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
 
     return warp_bridge.callable_(env_step, num_outputs=19, graph_mode=graph_mode)
+
+
+def grid_launch(serial, block, num_envs: int, inputs: list, outputs: list, block_dim: int):
+    """A per-env kernel of the self-collision grid: on a GPU the block version with ``block_dim``
+    threads per env (SimConfig.grid_block), on the CPU the serial one (there a block is one thread
+    anyway, and the plain loop is cheaper)."""
+    if block_dim > 0 and outputs[0].device.is_cuda:
+        wp.launch_tiled(block, dim=[num_envs], inputs=inputs, outputs=outputs, block_dim=block_dim)
+    else:
+        wp.launch(serial, dim=num_envs, inputs=inputs, outputs=outputs)
 
 
 def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], tuple]]:
