@@ -63,8 +63,10 @@ def experts() -> str:
 
 
 def bench_sim() -> str:
-    rows = ["| device | scene | grid | B | Warp env-steps/s | JAX twin env-steps/s | commit |",
-            "|---|---|---|---|---|---|---|"]
+    """One row per scene, grid and batch; a record timed with SimConfig.grid_block > 0 (the self-collision
+    grid's block kernels, bench_sim.py --grid-blocks) goes in its own column beside the one-thread loops."""
+    rows = ["| device | scene | grid | B | Warp env-steps/s | Warp, block grid | JAX twin env-steps/s | commit |",
+            "|---|---|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_sim_*.json")):
         if path.name.startswith("bench_sim_graph_modes"):
             continue
@@ -72,11 +74,17 @@ def bench_sim() -> str:
         recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
         keys = sorted({(r["task"], r["resolution"], r["batch"]) for r in recs})
         for task, res, b in keys:
-            rate = {r["backend"]: r["env_steps_per_s"] for r in recs
-                    if (r["task"], r["resolution"], r["batch"]) == (task, res, b)}
+            rate, block = {}, None
+            for r in recs:
+                if (r["task"], r["resolution"], r["batch"]) != (task, res, b):
+                    continue
+                if r["backend"] == "warp" and r.get("grid_block", 0) > 0:
+                    block = f"{r['env_steps_per_s']:,.0f} ({r['grid_block']} threads)"
+                else:
+                    rate[r["backend"]] = r["env_steps_per_s"]
             warp, twin = (f"{rate[k]:,.0f}" if k in rate else "—" for k in ("warp", "jax"))
             commit = recs[0].get("commit", "—")
-            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {twin} | {commit} |")
+            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {block or '—'} | {twin} | {commit} |")
     return "\n".join(rows)
 
 

@@ -344,6 +344,35 @@ def test_cloth_fold_expert_reaches_target(cache):
     assert p.mean() >= 0.706 - 0.02
 
 
+def test_cloth_fold_expert_holds_still_with_its_flags_up_before_the_fold_rises(cache):
+    """CLOTH_FOLD_PLAN.grasp_steps: the flags rise on still pickers, which stay still that many steps and grasp
+    there, and only then does the arc lift them (with one step, imitators lifted before their flags were up)."""
+    from dmfd_jax.tasks import cloth_fold
+
+    steps = cloth_fold.CLOTH_FOLD_PLAN.grasp_steps
+    assert steps > 1
+    e, params = dmfd_env.make("cloth_fold", num_envs=2, bank_size=2, cache_dir=cache)
+    expert = e.expert
+    state, _ = e.reset(jax.random.PRNGKey(0), params)
+    es = expert.init(state, params)
+    step = jax.jit(lambda k, s, a: e.step(k, s, a, params))
+    acts, held = [], []
+    for t in range(12):
+        es, action = expert.act(jax.random.PRNGKey(t), es, state, params)
+        state, _ = step(jax.random.PRNGKey(t), state, action)
+        acts.append(np.asarray(action).reshape(2, 2, 4))
+        held.append(np.asarray(state.sim.held))
+    acts, held = np.stack(acts), np.stack(held)  # [T, E, P, 4], [T, E, P]
+    for env in range(2):
+        up = np.nonzero(acts[:, env, :, 3].min(-1) > 0)[0]
+        assert len(up) > steps, "the expert never raised its flags"
+        t0 = up[0]
+        assert (acts[t0:t0 + steps, env, :, 3] > 0).all()
+        np.testing.assert_array_equal(acts[t0:t0 + steps, env, :, :3], 0.0)  # still while grasping
+        assert (held[t0, env] >= 0).all(), "the still flag-up step did not grasp"
+        assert (acts[t0 + steps, env, :, 1] > 0).all()  # then the arc rises
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name, target", [("cloth_fold_diag_pinned", 0.906), ("cloth_fold_diag", 0.927)])
 def test_diagonal_expert_reaches_target(name, target, cache):

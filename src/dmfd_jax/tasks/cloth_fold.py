@@ -97,6 +97,7 @@ class FoldPlan:
     tol: float = 2e-3            # position tolerance of the approach phases (m)
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
     press: float = 0.0           # descend this far below the grasp point with the flag up (m); 0: flag at GRASP
+    grasp_steps: int = 1         # env steps holding still with the flag up before the fold starts
 
 
 def arc_point(start, end, u, y_max, lift=0.0):
@@ -148,7 +149,9 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
             at_grasp = at_grasp & jnp.all(jnp.abs((grasp - pk)[..., 1]) < 0.25 * plan.press, axis=-1)
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
         nxt = jnp.where((nxt == DESCEND) & at_grasp, GRASP, nxt)
-        start_fold = phase == GRASP
+        # ``grasp_steps``: still steps with the flag up between the descent and the arc's first rise; with one,
+        # an imitator that blends the grasp step into its neighbours lifts before its flag is up
+        start_fold = (phase == GRASP) & (k >= plan.grasp_steps)
         end = jnp.clip(target_fn(env_state), low, high)
         arc_len = jnp.pi * jnp.max(jnp.linalg.norm((end - pk)[..., [0, 2]], axis=-1), axis=-1) / 2
         steps = jnp.maximum(plan.min_steps, jnp.ceil(arc_len / plan.speed)).astype(jnp.int32)
@@ -191,8 +194,11 @@ class ClothFoldPlan(FoldPlan):
 # a centimetre off still grasps when it raises the flag. The first plan grasped from 2 cm outside the edge
 # after a 2 mm approach, a bottleneck its imitators could not hit. (``press``, the pinned diagonal expert's
 # pressing grasp, is not used here: with it the CPU budget's policies learned worse,
-# experiments/results/learning_cpu_press_cloth_fold.json.)
-CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015)
+# experiments/results/learning_cpu_press_cloth_fold.json.) The flags rise on still pickers that stay still for
+# three steps before the arc lifts them: with one, the imitators' lift began a step early, before their flags
+# were up, and a picker a few millimetres high never grasped (experiments/results/
+# learning_cpu_grasp_hold_cloth_fold.json: 3 steps beat 1 and 5).
+CLOTH_FOLD_PLAN = ClothFoldPlan(out=0.0, hover=0.062, tol=0.01, grasp_tol=0.015, grasp_steps=3)
 
 
 # ------------------------------------------------------------------------------------------

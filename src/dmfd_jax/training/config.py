@@ -159,8 +159,10 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
                        offline_updates=10_000, eval_every=0, eval_episodes=4)
 # Cloth Fold: the same recipe; its starts are random (size, rotation), so all 10 evaluation episodes count, and
 # its demos are made all at once (demo_batch): the threaded CPU simulator makes a wide batch cheaper per
-# episode, so 64 demos cost less wall clock than 40 made 10 at a time.
-_CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=64, demo_batch=64)
+# episode. 128 of them: with the expert's still grasp (CLOTH_FOLD_PLAN.grasp_steps) the policies' grasps hit
+# and generalising over the starts became the limit (64 demos scored less, 20,000 offline updates less still:
+# experiments/results/learning_cpu_grasp_hold_cloth_fold.json).
+_CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, demo_batch=128)
 # Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
 # the policy's approach generalises only from many demos; DART noise on the holding pickers alone shows the expert
 # pulling the rope back into shape after a perturbed move (noise on the approach makes the grasp miss). As on the
