@@ -283,10 +283,10 @@ def grid_scan_kernel(count: wp.array2d(dtype=wp.int32), start: wp.array2d(dtype=
         total = total + count[e, c]
 
 
-# --- the same two per-env steps with one thread block per env (CUDA; warp_ops.grid_launches) ------
+# --- the same two per-env steps with one thread block per env (CUDA; warp_ops.grid_launch) --------
 # grid_setup and grid_scan loop over a whole env in one thread (N particles, 4 N cells): on a GPU
-# that is thousands of dependent memory reads per simulator step, which at small batches costs more
-# than every other kernel of the step together. Here the block's threads split the loop and combine
+# that is thousands of memory reads in a row per simulator step, where every other kernel's thread
+# makes a few dozen, so at small batches they set the step's pace. Here the block's threads split the loop and combine
 # their parts with tile reductions and a tile scan. Same results: min / max and integer sums do not
 # depend on the order. On the CPU a block is one thread (Warp's CPU tile semantics), i.e. the loops
 # above.
