@@ -114,12 +114,12 @@ def test_grid_and_brute_force_self_collision_search_agree():
 
 def _grid_passes(device: str, block: int):
     """The grid's per-env passes (bounding box + cell sizes, cell scan) on random inputs, serial
-    (block 0) or one thread block per env."""
+    (block 0) or one thread block per env (launched directly: warp_ops.grid_launch keeps the CPU on
+    the loops; the GPU dispatch is covered by the grid-vs-brute-force test below)."""
     import warp as wp
 
     from dmfd_jax import warp_bridge
     from dmfd_jax.sim import kernels as K
-    from dmfd_jax.sim.warp_ops import grid_launch
 
     warp_bridge.init()
     rng = np.random.default_rng(1)
@@ -129,15 +129,14 @@ def _grid_passes(device: str, block: int):
     count = wp.array(rng.integers(0, 5, (e, cells)).astype(np.int32), device=device)
     origin, cell = wp.zeros(e, dtype=wp.vec3, device=device), wp.zeros(e, dtype=float, device=device)
     dims, start = wp.zeros((e, 3), dtype=wp.int32, device=device), wp.zeros((e, cells), dtype=wp.int32, device=device)
-    grid_launch(K.grid_setup_kernel, K.grid_setup_block_kernel, e, [q, radius, 0.01, 64], [origin, cell, dims], block)
-    grid_launch(K.grid_scan_kernel, K.grid_scan_block_kernel, e, [count], [start], block)
-    if block > 0 and device == "cpu":  # grid_launch keeps the CPU on the loops: launch the block kernels directly
-        wp.launch_tiled(K.grid_setup_block_kernel, dim=[e], inputs=[q, radius, 0.01, 64],
-                        outputs=[origin, cell, dims], block_dim=block, device=device)
-        wp.launch_tiled(K.grid_scan_block_kernel, dim=[e], inputs=[count], outputs=[start], block_dim=block,
-                        device=device)
-    qn, cn = q.numpy(), count.numpy()
-    return [x.numpy() for x in (origin, cell, dims, start)], (qn, cn)
+    for serial, tiled, inputs, outputs in ((K.grid_setup_kernel, K.grid_setup_block_kernel, [q, radius, 0.01, 64],
+                                            [origin, cell, dims]),
+                                           (K.grid_scan_kernel, K.grid_scan_block_kernel, [count], [start])):
+        if block:
+            wp.launch_tiled(tiled, dim=[e], inputs=inputs, outputs=outputs, block_dim=block, device=device)
+        else:
+            wp.launch(serial, dim=e, inputs=inputs, outputs=outputs, device=device)
+    return [x.numpy() for x in (origin, cell, dims, start)], (q.numpy(), count.numpy())
 
 
 def _check_grid_passes(device: str, block: int):
