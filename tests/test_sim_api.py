@@ -148,6 +148,8 @@ def test_bad_shapes_and_dtypes_name_the_argument():
         sim.make_state(np.zeros((4, 3)), np.zeros((1, 1, 3)))
     with pytest.raises(ValueError, match="iterations"):
         sim.SimConfig(iterations=0)
+    with pytest.raises(ValueError, match="grid_block must be in 0..1024"):
+        sim.SimConfig(grid_block=2048)
 
 
 @pytest.mark.parametrize("backend", sim.BACKENDS)
