@@ -73,11 +73,12 @@ def fold_plan(q: np.ndarray, n: int, cfg: sim.SimConfig) -> tuple[np.ndarray, np
 
 
 def solver_config(solver: str, iterations: int, substeps: int = 4, resolution: int = 0,
-                  sweep: str = "gauss_seidel") -> sim.SimConfig:
+                  sweep: str = "gauss_seidel", self_collision: bool = True) -> sim.SimConfig:
     """PBD at the given passes and substeps; XPBD at sim.defaults' choice for the resolution and sweep."""
     if solver == "xpbd":
-        return cloth_config(resolution, solver="xpbd", sweep=sweep)
-    return dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps)
+        return cloth_config(resolution, solver="xpbd", sweep=sweep, self_collision=self_collision)
+    return dataclasses.replace(sim.CLOTH_CONFIG, iterations=iterations, substeps=substeps,
+                               self_collision=self_collision)
 
 
 def run_hang(n: int, cfg: sim.SimConfig, steps: int, top: float = 1.0, clip: float = 0.0) -> dict:
@@ -95,13 +96,13 @@ def run_hang(n: int, cfg: sim.SimConfig, steps: int, top: float = 1.0, clip: flo
 
 
 def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None,
-             solver: str = "pbd", sweep: str = "gauss_seidel") -> tuple[np.ndarray, float]:
+             solver: str = "pbd", sweep: str = "gauss_seidel", self_collision: bool = True) -> tuple[np.ndarray, float]:
     """Final positions of the four grid corners [4, 3] and the wall time. ``self_radius``
     None: the grid spacing (the default of :func:`sim.cloth_model`)."""
     s = sim.spacing_for(SIDE, n)
     model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
                             picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0))
-    cfg = solver_config(solver, iterations, substeps, n, sweep)
+    cfg = solver_config(solver, iterations, substeps, n, sweep, self_collision)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
     picker, acts = fold_plan(q[0], n, cfg)
     state = sim.make_state(q, picker[None])
@@ -144,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hang-clips", nargs="+", type=float, default=[0.0],
                     help="sizes (m) of the clips holding the corners (scripted.hanging_cloth); 0: the corner particle")
     ap.add_argument("--xpbd-sweep", default="gauss_seidel", choices=XPBD_SWEEPS)
+    ap.add_argument("--self-collision", default="on", choices=("on", "off"),
+                    help="off: the fold without cloth self-collision, to tell its share of a fold's error")
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
     device = provenance.device_name()
@@ -153,18 +156,19 @@ def main(argv=None) -> int:
     records = _Records(out)
     refs = {}
     sweep = args.xpbd_sweep
+    self_on = args.self_collision == "on"
 
     def config(solver: str, n: int, iterations: int) -> sim.SimConfig:
-        return solver_config(solver, iterations, resolution=n, sweep=sweep)
+        return solver_config(solver, iterations, resolution=n, sweep=sweep, self_collision=self_on)
 
     def solver_fields(solver: str, cfg: sim.SimConfig) -> dict:
         return {"solver": solver, **({"xpbd_sweep": sweep} if solver == "xpbd" else {}),
-                "iterations": cfg.iterations, "substeps": cfg.substeps}
+                "iterations": cfg.iterations, "substeps": cfg.substeps, "self_collision": cfg.self_collision}
 
     for solver in args.solvers if "fold" in args.measures else []:
         ref_cfg = config(solver, args.reference, args.reference_iterations)
         ref, t_ref = run_fold(args.reference, args.reference_iterations, self_radius=args.self_radius, solver=solver,
-                              sweep=sweep)
+                              sweep=sweep, self_collision=self_on)
         refs[solver] = (ref, ref_cfg)
         print(f"{solver} reference {args.reference}x{args.reference}: {t_ref:.1f} s")
         print("reference corners (m):\n" + np.array2string(ref, precision=4))
@@ -174,7 +178,8 @@ def main(argv=None) -> int:
         for n in args.resolutions:
             for it in (args.iterations if solver == "pbd" else [config(solver, n, 0).iterations]):
                 cfg = config(solver, n, it)
-                corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver, sweep=sweep)
+                corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver, sweep=sweep,
+                                     self_collision=self_on)
                 against = [solver] + (["pbd"] if solver != "pbd" and "pbd" in refs else [])
                 for vs in against:
                     ref_corners, vs_cfg = refs[vs]
