@@ -89,6 +89,11 @@ def time_steps(model, state, action, cfg, backend, min_time: float, repeats: int
     return statistics.median(rates)
 
 
+def block_variants(backend: str, task: str, values: list[int] | None) -> list:
+    """The block sizes to time for this backend and task ([None]: the config's own)."""
+    return values if backend == "warp" and task != "rope" and values else [None]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=["rope", "cloth", "cloth_reference"],
@@ -101,6 +106,9 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=DEFAULT_CLOTH_RESOLUTION)
     ap.add_argument("--grid-blocks", nargs="+", type=int, default=None,
                     help="cloth, warp: time each SimConfig.grid_block side by side (e.g. 0 256; default: the config's)")
+    ap.add_argument("--substep-blocks", nargs="+", type=int, default=None,
+                    help="cloth, warp: time each SimConfig.substep_block (the fused substep kernel; e.g. 0 128 256) "
+                         "side by side, crossed with --grid-blocks (default: the config's)")
     ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=str, default=None)
@@ -119,25 +127,28 @@ def main(argv=None) -> int:
     for task in args.tasks:
         res = 41 if task == "rope" else (120 if task == "cloth_reference" else args.resolution)
         for batch in (ref_batches if task == "cloth_reference" else batches):
-            runs = [(b, g) for b in args.backends
-                    for g in (args.grid_blocks if b == "warp" and task != "rope" and args.grid_blocks else [None])]
-            for backend, grid_block in runs:
+            runs = [(b, g, f) for b in args.backends for g in block_variants(b, task, args.grid_blocks)
+                    for f in block_variants(b, task, args.substep_blocks)]
+            for backend, grid_block, substep_block in runs:
                 if backend == "jax" and not jax_twin_fits(task, batch, res):
                     print(f"{task:16s} {res:5d} {batch:6d} {backend:>7s} {'skipped (memory)':>14s}", flush=True)
                     continue
                 model, state, action, cfg = rope_scene(batch, res) if task == "rope" else cloth_scene(batch, res)
                 if grid_block is not None:
                     cfg = dataclasses.replace(cfg, grid_block=grid_block)
+                if substep_block is not None:
+                    cfg = dataclasses.replace(cfg, substep_block=substep_block)
                 rate = time_steps(model, state, action, cfg, backend, min_time, args.repeats)
                 rec = {"device": dev, "task": "rope" if task == "rope" else "cloth",
                        "resolution": res, "batch": batch, "backend": backend,
                        "env_steps_per_s": round(rate, 2),
                        "substeps": cfg.substeps, "iterations": cfg.iterations,
                        "self_collision": cfg.self_collision, "grid_block": cfg.grid_block,
+                       "substep_block": cfg.substep_block,
                        "graph_mode": os.environ.get("DMFD_WARP_GRAPH_MODE", "default"),
                        "jax": jax.__version__, "commit": commit(), "command": command(argv)}
                 records.append(rec)
-                label = backend if grid_block is None else f"{backend}/{grid_block}"
+                label = "/".join([backend] + [str(v) for v in (grid_block, substep_block) if v is not None])
                 print(f"{task:16s} {res:5d} {batch:6d} {label:>7s} {rate:14.1f}", flush=True)
                 out.write_text(json.dumps(records, indent=1) + "\n")  # after each record: a cut-off run keeps its rows
     print(f"wrote {out}")

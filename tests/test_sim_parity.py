@@ -178,3 +178,53 @@ def test_grid_and_brute_force_search_agree_on_gpu():
                       dict(self_search="brute"))]
     np.testing.assert_array_equal(out[0], out[2])
     np.testing.assert_array_equal(out[1], out[2])
+
+
+def _fused_vs_passes(device=None, blocks=(64,), iterations=8):
+    """The cloth scene of the parity test (contacts, a grasp, self-collision) through the per-pass
+    kernels and through the fused substep kernel: trajectories [T, E, N, 3] of both."""
+    import jax
+
+    cfg = dataclasses.replace(scenes.TEST_CLOTH, steps_per_action=3, iterations=iterations)
+    model, state = scenes.folded_cloth(num_envs=2)
+    picker = np.asarray(state.particle_q)[:, :1] + np.array([0.0, 0.02, 0.0], np.float32)
+    state = state.replace(picker_q=jnp.asarray(picker), held=jnp.full((2, 1), -1, jnp.int32))
+    acts = jnp.asarray(scenes.actions(3, 2, 1, (0.2, 0.5, 0.1, 1.0)))
+    if device is not None:
+        model, state, acts = jax.device_put((model, state, acts), device)
+    runs = [np.asarray(sim.rollout(model, state, acts, dataclasses.replace(cfg, substep_block=b), "warp")[1])
+            for b in (0, *blocks)]
+    return runs[0], runs[1:]
+
+
+@pytest.mark.parametrize("iterations", [8, 7])
+def test_fused_substeps_match_the_per_pass_kernels_on_cpu(monkeypatch, iterations):
+    # same funcs in the same order per particle: bitwise equal, with an even and an odd pass count (the
+    # last pass lands in q or in its ping-pong partner)
+    from dmfd_jax.sim import warp_ops
+
+    calls = []
+    launch = warp_ops.launch_substeps
+    monkeypatch.setattr(warp_ops, "launch_substeps", lambda *a: calls.append(a[-1]) or launch(*a))
+    passes, (fused,) = _fused_vs_passes(iterations=iterations)
+    assert calls and set(calls) == {64}, "the fused kernel did not run"
+    np.testing.assert_array_equal(fused, passes)
+    assert np.max(np.abs(passes[-1] - passes[0])) > 1e-2, "the scene should move"
+
+
+def test_fused_substeps_reject_xpbd():
+    with pytest.raises(ValueError, match="substep_block fuses the PBD passes only"):
+        sim.SimConfig(solver="xpbd", substep_block=64)
+    with pytest.raises(ValueError, match="substep_block must be in 0..1024"):
+        sim.SimConfig(substep_block=-1)
+
+
+@pytest.mark.gpu
+def test_fused_substeps_match_the_per_pass_kernels_on_gpu():
+    # many threads per env, the block barrier between passes: a missing barrier reads a half-written pass
+    import jax
+
+    gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
+    passes, fused = _fused_vs_passes(gpu, blocks=(256, 96, 32))
+    for f in fused:
+        np.testing.assert_array_equal(f, passes)

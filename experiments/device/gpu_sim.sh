@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine (device tool), after .devwarp/b/unpack.sh: the GPU tests and benchmarks.
 # Usage: bash experiments/device/gpu_sim.sh [tests|grid|bench|study|render|train_state|train_image|train|all]...
-# (grid: the self-collision grid's block kernels, SimConfig.grid_block, checked by the gpu-marked parity tests and
+# (grid: the self-collision grid's block kernels and the fused substep kernel, SimConfig.grid_block and
+# SimConfig.substep_block, checked by the gpu-marked parity tests and
 # timed beside the one-thread loops, Warp and the twin in one process; COMMIT=<sha> stamps the records)
 # Pure-Python wheels the machine lacks (tyro, tensorboardX), carried in .devwarp/py, are unpacked into /tmp/site.
 set -uo pipefail
@@ -22,7 +23,7 @@ for what in "${@:-all}"; do
   fi
   if [[ $what == grid ]]; then
     python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py 2>&1 | tail -n 15 | tee "$OUT/tests_gpu.txt"
-    python3 experiments/bench_sim.py --tasks cloth cloth_reference rope --grid-blocks 0 256 \
+    python3 experiments/bench_sim.py --tasks cloth cloth_reference rope --grid-blocks 0 256 --substep-blocks 0 256 \
       --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
   fi
   if [[ $what == bench || $what == all ]]; then

@@ -381,6 +381,28 @@ def grid_candidates_kernel(
     pad_candidates(cand, cand_d, e, i, cnt)
 
 
+# Each per-particle kernel of a substep (predict, solve, finalize) is a wp.func called by its
+# one-pass kernel and by the fused substep kernel below, so both paths run the same code.
+@wp.func
+def predict_particle(
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    qd: wp.array2d(dtype=wp.vec3),
+    gdt: float,
+    damp: float,
+    dt: float,
+    x0: wp.array2d(dtype=wp.vec3),
+    q: wp.array2d(dtype=wp.vec3),
+    e: int,
+    i: int,
+):
+    x = q[e, i]
+    x0[e, i] = x
+    if eff_w(inv_mass, held, e, i) > 0.0:
+        v = (qd[e, i] + wp.vec3(0.0, -gdt, 0.0)) * damp
+        q[e, i] = x + v * dt
+
+
 @wp.kernel
 def predict_kernel(
     inv_mass: wp.array2d(dtype=float),
@@ -394,11 +416,7 @@ def predict_kernel(
 ):
     """x0 <- q; q <- q + v dt with v = (qd + g dt) * damp for free particles (in place)."""
     e, i = wp.tid()
-    x = q[e, i]
-    x0[e, i] = x
-    if eff_w(inv_mass, held, e, i) > 0.0:
-        v = (qd[e, i] + wp.vec3(0.0, -gdt, 0.0)) * damp
-        q[e, i] = x + v * dt
+    predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
 
 
 @wp.func
@@ -515,8 +533,8 @@ def self_collision(
     return acc, cnt
 
 
-@wp.kernel
-def solve_kernel(
+@wp.func
+def solve_particle(
     x: wp.array2d(dtype=wp.vec3),
     x0: wp.array2d(dtype=wp.vec3),
     inv_mass: wp.array2d(dtype=float),
@@ -535,16 +553,15 @@ def solve_kernel(
     box_half: wp.array2d(dtype=wp.vec3),
     picker_q: wp.array2d(dtype=wp.vec3),
     picker_radius: wp.array(dtype=float),
-    x_out: wp.array2d(dtype=wp.vec3),
+    e: int,
+    i: int,
 ):
     """One Jacobi pass: stencil distance constraints and self-collision, averaged (FleX local
     relaxation), then contact projection."""
-    e, i = wp.tid()
     xi = x[e, i]
     wi = eff_w(inv_mass, held, e, i)
     if wi <= 0.0:
-        x_out[e, i] = xi
-        return
+        return xi
     r = i // nx
     c = i - r * nx
     acc = wp.vec3(0.0, 0.0, 0.0)
@@ -572,7 +589,37 @@ def solve_kernel(
     if cnt > 0.0:
         p = xi + acc * (relaxation / wp.max(cnt, 1.0))
     p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
-    x_out[e, i] = p
+    return p
+
+
+@wp.kernel
+def solve_kernel(
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    rest: wp.array2d(dtype=float),
+    stiffness: wp.array2d(dtype=float),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    nx: int,
+    ny: int,
+    relaxation: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    x_out: wp.array2d(dtype=wp.vec3),
+):
+    """One Jacobi pass: stencil distance constraints and self-collision, averaged (FleX local
+    relaxation), then contact projection."""
+    e, i = wp.tid()
+    x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
+                                 nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
+                                 e, i)
 
 
 # --- XPBD (SimConfig.solver = "xpbd") -------------------------------------------------------
@@ -914,8 +961,8 @@ def step_sleep_kernel(
             qd[e, i] = wp.vec3(0.0, 0.0, 0.0)
 
 
-@wp.kernel
-def finalize_kernel(
+@wp.func
+def finalize_particle(
     x0: wp.array2d(dtype=wp.vec3),
     xf: wp.array2d(dtype=wp.vec3),
     inv_mass: wp.array2d(dtype=float),
@@ -931,10 +978,9 @@ def finalize_kernel(
     max_speed: float,
     q: wp.array2d(dtype=wp.vec3),
     qd: wp.array2d(dtype=wp.vec3),
+    e: int,
+    i: int,
 ):
-    """Coulomb friction on the substep's tangential motion (normal impulse estimated from the
-    predicted approach speed), v = dx / dt, sleep threshold, speed clamp. In place on q, qd."""
-    e, i = wp.tid()
     start = x0[e, i]
     if eff_w(inv_mass, held, e, i) <= 0.0:
         q[e, i] = start
@@ -980,3 +1026,107 @@ def finalize_kernel(
         v = v * (max_speed / wp.max(speed, EPS))
     q[e, i] = x
     qd[e, i] = v
+
+
+@wp.kernel
+def finalize_kernel(
+    x0: wp.array2d(dtype=wp.vec3),
+    xf: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    gdt: float,
+    damp: float,
+    dt: float,
+    friction: float,
+    sleep_speed: float,
+    max_speed: float,
+    q: wp.array2d(dtype=wp.vec3),
+    qd: wp.array2d(dtype=wp.vec3),
+):
+    """Coulomb friction on the substep's tangential motion (normal impulse estimated from the
+    predicted approach speed), v = dx / dt, sleep threshold, speed clamp. In place on q, qd."""
+    e, i = wp.tid()
+    finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
+                      sleep_speed, max_speed, q, qd, e, i)
+
+
+# --- all substeps of one simulator step in one launch (SimConfig.substep_block; warp_ops) -----------
+# The per-pass path launches predict, `iterations` solve passes and finalize for every substep:
+# 4 x 12 = 48 launches per simulator step, most of an env step's ~430, each too small to fill a GPU
+# at small batches. Here one thread block owns one env for the whole step: its threads split the
+# particles, and a block barrier between the passes stands where the launch boundary stood (a pass
+# reads its neighbours' positions from the previous one). Same funcs, same order per particle, the
+# same Jacobi ping-pong (q -> xa -> q ...), so the result is bitwise the per-pass path's. The env's
+# arrays stay in global memory (on the GPU its ~20 KB of positions live in L1/L2 for the whole step).
+
+
+@wp.func
+def block_barrier(lane: int):
+    """Waits for every thread of the block: Warp's block-wide tile reduction synchronises the block
+    before it reads the shared tile (on the CPU a block is one thread and this is a no-op sum)."""
+    return wp.tile_extract(wp.tile_sum(wp.tile(lane)), 0)
+
+
+@wp.kernel
+def substeps_block_kernel(
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    rest: wp.array2d(dtype=float),
+    stiffness: wp.array2d(dtype=float),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    nx: int,
+    ny: int,
+    relaxation: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    gdt: float,
+    damp: float,
+    dt: float,
+    friction: float,
+    sleep_speed: float,
+    max_speed: float,
+    substeps: int,
+    iterations: int,
+    q: wp.array2d(dtype=wp.vec3),
+    qd: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    xa: wp.array2d(dtype=wp.vec3),
+):
+    """``substeps`` x (predict, ``iterations`` PBD Jacobi passes, finalize) for env ``e``, in place
+    on q and qd; xa is the ping-pong partner, x0 the substep's start (as in the per-pass path)."""
+    e, lane = wp.tid()
+    width = wp.block_dim()
+    n = q.shape[1]
+    for _s in range(substeps):
+        for i in range(lane, n, width):
+            predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
+        block_barrier(lane)
+        for it in range(iterations):
+            if it % 2 == 0:
+                for i in range(lane, n, width):
+                    xa[e, i] = solve_particle(q, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                              self_friction, nx, ny, relaxation, contact_radius, box_center,
+                                              box_half, picker_q, picker_radius, e, i)
+            else:
+                for i in range(lane, n, width):
+                    q[e, i] = solve_particle(xa, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                             self_friction, nx, ny, relaxation, contact_radius, box_center,
+                                             box_half, picker_q, picker_radius, e, i)
+            block_barrier(lane)
+        # finalize reads and writes only particle i: no barrier before the next substep's predict
+        for i in range(lane, n, width):
+            if iterations % 2 == 0:
+                finalize_particle(x0, q, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt,
+                                  friction, sleep_speed, max_speed, q, qd, e, i)
+            else:
+                finalize_particle(x0, xa, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt,
+                                  friction, sleep_speed, max_speed, q, qd, e, i)

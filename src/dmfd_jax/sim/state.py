@@ -115,6 +115,10 @@ class SimConfig:
                       on a GPU (kernels.grid_setup_block_kernel); 0: one thread each, the plain
                       loops the CPU runs. Same list either way. 0 until the block kernels have run on
                       a GPU (tests/test_sim_parity.py's gpu tests, experiments/bench_sim.py --grid-blocks)
+    substep_block:    threads per env of the fused substep kernel (kernels.substeps_block_kernel: all
+                      substeps and passes of a simulator step in one launch, one thread block per env);
+                      0: one launch per pass. PBD only; bitwise the same result either way. On the CPU
+                      a block is one thread, so any value > 0 runs the fused loop serially per env
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
@@ -150,6 +154,7 @@ class SimConfig:
     self_friction: float = 0.3
     self_search: str = "grid"
     grid_block: int = 0
+    substep_block: int = 0
     solver: str = "pbd"
     density: float = 0.2
     stretch_compliance: float = 0.01
@@ -163,12 +168,18 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= int(self.grid_block) <= 1024:
             raise ValueError(f"SimConfig.grid_block must be in 0..1024 (threads per block), got {self.grid_block}")
+        if not 0 <= int(self.substep_block) <= 1024:
+            raise ValueError(f"SimConfig.substep_block must be in 0..1024 (threads per block), got "
+                             f"{self.substep_block}")
         if self.self_search not in ("grid", "brute"):
             raise ValueError(f"SimConfig.self_search must be 'grid' or 'brute', got {self.self_search!r}")
         if self.xpbd_sweep not in XPBD_SWEEPS:
             raise ValueError(f"SimConfig.xpbd_sweep must be one of {XPBD_SWEEPS}, got {self.xpbd_sweep!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"SimConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.substep_block and self.solver != "pbd":
+            raise ValueError(f"SimConfig.substep_block fuses the PBD passes only; set it to 0 for solver "
+                             f"{self.solver!r}")
         for name in ("stretch_compliance", "shear_compliance", "bend_compliance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)}")

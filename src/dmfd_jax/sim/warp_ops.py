@@ -38,6 +38,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
     gs = xpbd and cfg.xpbd_sweep == "gauss_seidel"
     a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
     colours = gs_colours(cfg, nx, ny) if gs else ()
+    fused = cfg.substep_block > 0  # SimConfig rejects it for XPBD
 
     def env_step(
         rest: _A2F, stiffness: _A2F, contact_radius: _A1F, self_radius: _A1F,
@@ -99,7 +100,13 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                           outputs=[cand, cand_d])
             if cfg.step_sleep_speed > 0.0:
                 wp.copy(q_start, q)
-            for _ in range(cfg.substeps):
+            if fused:
+                launch_substeps(num_envs, [inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                           cfg.self_friction, nx, ny, cfg.relaxation, contact_radius, box_center,
+                                           box_half, picker_q, picker_radius, gdt, damp, dt, cfg.friction,
+                                           cfg.substep_sleep_speed, cfg.max_speed, cfg.substeps, cfg.iterations],
+                                [q, qd, x0, xa], cfg.substep_block)
+            for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
                           inputs=[inv_mass, held, qd, gdt, damp, dt], outputs=[x0, q])
@@ -151,6 +158,13 @@ def grid_launch(serial, block, num_envs: int, inputs: list, outputs: list, block
         wp.launch_tiled(block, dim=[num_envs], inputs=inputs, outputs=outputs, block_dim=block_dim)
     else:
         wp.launch(serial, dim=num_envs, inputs=inputs, outputs=outputs)
+
+
+def launch_substeps(num_envs: int, inputs: list, outputs: list, block_dim: int):
+    """The fused substeps (kernels.substeps_block_kernel): one block of ``block_dim`` threads per env
+    on a GPU; on the CPU Warp runs a block as one thread."""
+    wp.launch_tiled(K.substeps_block_kernel, dim=[num_envs], inputs=inputs, outputs=outputs,
+                    block_dim=block_dim if outputs[0].device.is_cuda else 1)
 
 
 def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], tuple]]:
