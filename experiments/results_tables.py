@@ -63,10 +63,13 @@ def experts() -> str:
 
 
 def bench_sim() -> str:
-    """One row per scene, grid and batch; a record timed with SimConfig.grid_block > 0 (the self-collision
-    grid's block kernels, bench_sim.py --grid-blocks) goes in its own column beside the one-thread loops."""
-    rows = ["| device | scene | grid | B | Warp env-steps/s | Warp, block grid | JAX twin env-steps/s | commit |",
-            "|---|---|---|---|---|---|---|---|"]
+    """One row per scene, grid and batch; records timed with SimConfig.grid_block > 0 (the self-collision
+    grid's block kernels, bench_sim.py --grid-blocks) or SimConfig.substep_block > 0 (the fused substep
+    kernel, --substep-blocks) go in their own columns beside the per-pass, one-thread-loop default."""
+    variants = {(False, False): "warp", (True, False): "grid", (False, True): "fused", (True, True): "both"}
+    rows = ["| device | scene | grid | B | Warp env-steps/s | Warp, block grid | Warp, fused substeps "
+            "| Warp, both | JAX twin env-steps/s | commit |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_sim_*.json")):
         if path.name.startswith("bench_sim_graph_modes"):
             continue
@@ -74,17 +77,19 @@ def bench_sim() -> str:
         recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
         keys = sorted({(r["task"], r["resolution"], r["batch"]) for r in recs})
         for task, res, b in keys:
-            rate, block = {}, None
+            cell = {}
             for r in recs:
                 if (r["task"], r["resolution"], r["batch"]) != (task, res, b):
                     continue
-                if r["backend"] == "warp" and r.get("grid_block", 0) > 0:
-                    block = f"{r['env_steps_per_s']:,.0f} ({r['grid_block']} threads)"
-                else:
-                    rate[r["backend"]] = r["env_steps_per_s"]
-            warp, twin = (f"{rate[k]:,.0f}" if k in rate else "—" for k in ("warp", "jax"))
+                if r["backend"] == "jax":
+                    cell["jax"] = f"{r['env_steps_per_s']:,.0f}"
+                    continue
+                g, f = r.get("grid_block", 0), r.get("substep_block", 0)
+                threads = ", ".join(f"{n} {v}" for n, v in (("grid", g), ("substeps", f)) if v)
+                cell[variants[g > 0, f > 0]] = f"{r['env_steps_per_s']:,.0f}" + (f" ({threads})" if threads else "")
+            cols = " | ".join(cell.get(k, "—") for k in ("warp", "grid", "fused", "both", "jax"))
             commit = recs[0].get("commit", "—")
-            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {warp} | {block or '—'} | {twin} | {commit} |")
+            rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {cols} | {commit} |")
     return "\n".join(rows)
 
 
