@@ -77,3 +77,13 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
     _gpu_run(tmp_path / "empty", [])
     with pytest.raises(ValueError, match="no evaluation"):
         mod.collect(tmp_path / "empty", "r")
+
+
+def test_commit_prefers_dmfd_commit_over_the_checkout(monkeypatch):
+    # the GPU machine's copy of the tree may carry a stale .git: the commit passed in must win
+    from dmfd_jax import provenance
+
+    monkeypatch.setenv("DMFD_COMMIT", "abc1234")
+    assert provenance.commit() == "abc1234"
+    monkeypatch.delenv("DMFD_COMMIT")
+    assert provenance.commit() != "abc1234"

@@ -7,7 +7,8 @@
 # Pure-Python wheels the machine lacks (tyro, tensorboardX), carried in .devwarp/py, are unpacked into /tmp/site.
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-export DMFD_COMMIT=${COMMIT:-unknown}  # the machine gets the tree without .git (provenance.commit)
+export DMFD_COMMIT=${COMMIT:-unknown}  # the machine's tree has no .git or a stale one (provenance.commit)
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}  # tests/conftest.py defaults to the CPU: the gpu tests would skip
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done

@@ -13,15 +13,18 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def commit() -> str:
-    """Short hash of HEAD, ``+dirty`` when tracked files differ from it; ``unknown`` outside a git checkout
-    (the GPU machine receives a copy of the tree without .git: pass the commit in there, as DMFD_COMMIT)."""
+    """Short hash of HEAD, ``+dirty`` when tracked files differ from it; ``unknown`` outside a git checkout.
+    DMFD_COMMIT, when set, wins: the GPU machine's copy of the tree has no .git or a stale one (there the
+    scripts pass the commit in)."""
+    if os.environ.get("DMFD_COMMIT"):
+        return os.environ["DMFD_COMMIT"]
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return os.environ.get("DMFD_COMMIT", "unknown")
+        return "unknown"
     return head + ("+dirty" if dirty else "")
 
 

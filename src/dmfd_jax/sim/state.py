@@ -113,12 +113,16 @@ class SimConfig:
                       "brute" (all pairs, O(N^2)); both give the same list
     grid_block:       threads per env of the grid's two per-env passes (bounding box, cell scan)
                       on a GPU (kernels.grid_setup_block_kernel); 0: one thread each, the plain
-                      loops the CPU runs. Same list either way. 0 until the block kernels have run on
-                      a GPU (tests/test_sim_parity.py's gpu tests, experiments/bench_sim.py --grid-blocks)
+                      loops the CPU runs whatever this says. Same list either way (tests/test_sim_parity.py's
+                      gpu tests); 256, the faster choice on an H100 at the default grid
+                      (experiments/results/bench_sim_<device>.json, bench_sim.py --grid-blocks)
     substep_block:    threads per env of the fused substep kernel (kernels.substeps_block_kernel: all
                       substeps and passes of a simulator step in one launch, one thread block per env);
-                      0: one launch per pass. PBD only; bitwise the same result either way. On the CPU
-                      a block is one thread, so any value > 0 runs the fused loop serially per env
+                      0: one launch per pass. PBD only; bitwise the same result either way (on a GPU too,
+                      the gpu tests). Off: slower than the per-pass launches on an H100, since one block
+                      runs a whole env's passes on one SM (bench_sim_<device>.json and
+                      bench_fused_threads_<device>.json in experiments/results/). On the CPU a block is one
+                      thread, so any value > 0 runs the fused loop serially per env
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
@@ -153,7 +157,7 @@ class SimConfig:
     self_margin: float = 0.01
     self_friction: float = 0.3
     self_search: str = "grid"
-    grid_block: int = 0
+    grid_block: int = 256
     substep_block: int = 0
     solver: str = "pbd"
     density: float = 0.2
