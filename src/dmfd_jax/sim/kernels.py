@@ -1059,8 +1059,11 @@ def finalize_kernel(
 # at small batches. Here one thread block owns one env for the whole step: its threads split the
 # particles, and a block barrier between the passes stands where the launch boundary stood (a pass
 # reads its neighbours' positions from the previous one). Same funcs, same order per particle, the
-# same Jacobi ping-pong (q -> xa -> q ...), so the result is bitwise the per-pass path's. The env's
-# arrays stay in global memory (on the GPU its ~20 KB of positions live in L1/L2 for the whole step).
+# same Jacobi ping-pong (q -> xa -> q ...), so the result is bitwise the per-pass path's (its JAX twin is
+# therefore the per-pass twin, jax_ops.env_step). The env's arrays stay in global memory. Off by default:
+# on an H100 it is slower than the per-pass launches it replaces (one block runs a whole env's passes on
+# one SM, and each barrier is a tile reduction; experiments/results/bench_fused_threads_*.json); kept as
+# the tested starting point for a version that holds the env in shared memory.
 
 
 @wp.func
