@@ -1061,9 +1061,9 @@ def finalize_kernel(
 # reads its neighbours' positions from the previous one). Same funcs, same order per particle, the
 # same Jacobi ping-pong (q -> xa -> q ...), so the result is bitwise the per-pass path's (its JAX twin is
 # therefore the per-pass twin, jax_ops.env_step). The env's arrays stay in global memory. Off by default:
-# on an H100 it is slower than the per-pass launches it replaces (one block runs a whole env's passes on
-# one SM, and each barrier is a tile reduction; experiments/results/bench_fused_threads_*.json); kept as
-# the tested starting point for a version that holds the env in shared memory.
+# on an H100 it is slower than the per-pass launches it replaces (presumably as one block runs a whole env's
+# passes on one SM, with few threads to hide memory latency; experiments/results/bench_fused_threads_*.json);
+# kept as the tested starting point for a version that holds the env in shared memory.
 
 
 @wp.func

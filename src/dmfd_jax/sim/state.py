@@ -119,8 +119,8 @@ class SimConfig:
     substep_block:    threads per env of the fused substep kernel (kernels.substeps_block_kernel: all
                       substeps and passes of a simulator step in one launch, one thread block per env);
                       0: one launch per pass. PBD only; bitwise the same result either way (on a GPU too,
-                      the gpu tests). Off: slower than the per-pass launches on an H100, since one block
-                      runs a whole env's passes on one SM (bench_sim_<device>.json and
+                      the gpu tests). Off: slower than the per-pass launches on an H100 (one block runs a
+                      whole env's passes on one SM; bench_sim_<device>.json and
                       bench_fused_threads_<device>.json in experiments/results/). On the CPU a block is one
                       thread, so any value > 0 runs the fused loop serially per env
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
