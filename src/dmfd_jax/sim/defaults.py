@@ -4,7 +4,10 @@ The reference FleX scenes use a particle spacing of 0.00625 m (the diagonal task
 120 x 120). Simulating that is ~9x the work of a 40 x 40 grid per pass, so the tasks run a
 coarser grid by default. This is a speed choice, not a fidelity one: PBD's stiffness depends on the
 resolution, so the 40 x 40 cloth folds stiffer than the reference grid (``experiments/resolution_study.py``
-compares a scripted diagonal fold at both; its target, 1 cm mean corner error, is not met).
+compares a scripted diagonal fold at both; its target, 1 cm mean corner error, is met at 4-7 passes per
+substep but not at DEFAULT_CLOTH_ITERATIONS, which stays because the diagonal experts score far lower at the
+reference grid either way: experiments/results/resolution_study_pbd_passes_cpu.json and
+experts_reference_resolution_cpu.json).
 ``cloth_config(n, solver="xpbd")`` selects the opt-in XPBD solver, whose material is set in physical
 units (state.SimConfig), with its Gauss-Seidel sweep; ``sweep="jacobi"`` the earlier Jacobi sweep.
 """
