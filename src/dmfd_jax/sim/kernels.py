@@ -1114,22 +1114,16 @@ def substeps_block_kernel(
             predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
         block_barrier(lane)
         for it in range(iterations):
-            if it % 2 == 0:
-                for i in range(lane, n, width):
-                    xa[e, i] = solve_particle(q, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
-                                              self_friction, nx, ny, relaxation, contact_radius, box_center,
-                                              box_half, picker_q, picker_radius, e, i)
-            else:
-                for i in range(lane, n, width):
-                    q[e, i] = solve_particle(xa, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
-                                             self_friction, nx, ny, relaxation, contact_radius, box_center,
-                                             box_half, picker_q, picker_radius, e, i)
+            # Jacobi ping-pong: even passes read q and write xa, odd passes the other way round
+            src = wp.where(it % 2 == 0, q, xa)
+            dst = wp.where(it % 2 == 0, xa, q)
+            for i in range(lane, n, width):
+                dst[e, i] = solve_particle(src, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                           self_friction, nx, ny, relaxation, contact_radius, box_center, box_half,
+                                           picker_q, picker_radius, e, i)
             block_barrier(lane)
         # finalize reads and writes only particle i: no barrier before the next substep's predict
+        xf = wp.where(iterations % 2 == 0, q, xa)  # where the last pass landed
         for i in range(lane, n, width):
-            if iterations % 2 == 0:
-                finalize_particle(x0, q, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt,
-                                  friction, sleep_speed, max_speed, q, qd, e, i)
-            else:
-                finalize_particle(x0, xa, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt,
-                                  friction, sleep_speed, max_speed, q, qd, e, i)
+            finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
+                              sleep_speed, max_speed, q, qd, e, i)
