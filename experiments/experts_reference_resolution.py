@@ -30,8 +30,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", nargs="+", type=int, default=[0])
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    dev = jax.devices()[0]
-    device = "cpu" if dev.platform == "cpu" else dev.device_kind.replace(" ", "_")
+    device = provenance.device_name()
     records = []
     for task in args.tasks:
         for res in args.resolutions:
