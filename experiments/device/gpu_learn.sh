@@ -16,6 +16,7 @@
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda}
+export DMFD_COMMIT=${COMMIT:-unknown}  # the machine's tree has no .git or a stale one (provenance.commit)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 NAME=${NAME:-diag_image_60k} ENV=${ENV:-cloth_fold_diag} OBS=${OBS:-image} DEMOS=${DEMOS:-2000} LIMIT=${LIMIT:-540}
 RUN=/tmp/runs/$NAME
