@@ -79,6 +79,17 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
         mod.collect(tmp_path / "empty", "r")
 
 
+def test_collect_learn_takes_the_chunk_speeds_from_train_csv_without_train_jsonl(tmp_path):
+    # the device tool caps the files one call brings back: train.jsonl may stay behind, train.csv has the same rows
+    mod = load_script("device/collect_learn")
+    _gpu_run(tmp_path, [_ev(10, 0.0, 0.2), _ev(20, 0.1, 0.3)])
+    (tmp_path / "r" / "train.jsonl").unlink()
+    (tmp_path / "r" / "train.csv").write_text("env_steps,time,env_steps_per_s\n10,1.5,120.5\n20,2.5,130.25\n")
+    assert mod.collect(tmp_path, "r")["chunk_env_steps_per_s"] == [120.5, 130.2]
+    (tmp_path / "r" / "train.csv").unlink()
+    assert "chunk_env_steps_per_s" not in mod.collect(tmp_path, "r")  # neither: no speeds, not made-up ones
+
+
 def test_commit_prefers_dmfd_commit_over_the_checkout(monkeypatch):
     # the GPU machine's copy of the tree may carry a stale .git: the commit passed in must win
     from dmfd_jax import provenance

@@ -7,7 +7,7 @@ backend; learning_check.baselines), so the record stands beside them as the CPU 
 
 Reads NAME/final_eval.json, NAME/config.json and NAME/eval.jsonl (the learning curve), NAME.wall.txt
 (the last call's wall clock, commit, limit, extra arguments), gpu.txt (the card), NAME.demos.json (the
-demo set's manifest) and NAME/train.jsonl (each chunk's speed). One record per (env, obs_mode, algo,
+demo set's manifest) and NAME/train.jsonl or else NAME/train.csv (each chunk's speed). One record per (env, obs_mode, algo,
 env_steps, device), replaced when measured again; the curve is kept in the record.
 
 A run its LIMIT stopped has no final_eval.json: it is recorded at its last evaluation with
@@ -18,6 +18,7 @@ the curve keeps the last evaluation at each step and ``superseded_evals`` the on
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -39,6 +40,15 @@ def by_step(rows: list[dict]) -> tuple[list[dict], list[dict]]:
             superseded.append(last[r["env_steps"]])
         last[r["env_steps"]] = r
     return [last[k] for k in sorted(last)], superseded
+
+
+def read_csv(path: Path) -> list[dict]:
+    """train.csv's rows as numbers: the fallback where the device tool did not bring train.jsonl back (it caps
+    the files of one call); the Logger writes the same records to both."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
 
 
 def _point(c: dict) -> dict:
@@ -81,7 +91,7 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
         rec["demo_generated_s"] = demo["generated_s"]
     # each chunk's env steps per second of wall clock (from the end of the chunk before: the first chunk's
     # includes compiling, later ones the evaluation between chunks)
-    chunks, _ = by_step(read_jsonl(str(run / "train.jsonl")))
+    chunks, _ = by_step(read_jsonl(str(run / "train.jsonl")) or read_csv(run / "train.csv"))
     if chunks:
         rec["chunk_env_steps_per_s"] = [round(c["env_steps_per_s"], 1) for c in chunks if "env_steps_per_s" in c]
     if superseded:
