@@ -154,6 +154,24 @@ def test_diagonal_p_hat_is_comparable_across_resolutions():
     assert res[40][-1] == pytest.approx(1.0, abs=1e-5)  # the complete diagonal fold is perfect
 
 
+@pytest.mark.parametrize("pinned", [False, True])
+def test_diagonal_expert_aims_at_the_same_point_of_the_cloth_at_every_resolution(pinned):
+    """The plan's insets count rows of the default grid: at 60 and 120 per side the grasped particle lies where
+    it lies at 40, within half a spacing of the grid in use (counted on the 120 grid, it was 6 cm off)."""
+    from dmfd_jax.tasks import cloth_fold_diag as cfd
+
+    plan = cfd.PINNED_PLAN if pinned else cfd.UNPINNED_PLAN
+    base = get_spec("cloth_fold_diag_pinned" if pinned else "cloth_fold_diag")
+    where = {}
+    for n in (40, 60, 120):
+        task = make_task(spec.override(base, {"object.resolution": n}))
+        row, col = divmod(cfd.grasp_particle(plan, task.nx, task.ny), task.nx)
+        where[n] = (np.array([task.ny - 1 - row, col]) * task.spacing, task.spacing)
+    assert cfd.grasp_particle(plan, 40, 40) == (40 - 1 - plan.inset) * 40 + plan.col_inset  # the tuned grid's
+    for n in (60, 120):
+        assert np.abs(where[n][0] - where[40][0]).max() <= 0.5 * where[n][1] + 1e-9, n
+
+
 # ------------------------------------------------------------------------------------------
 # Specs
 # ------------------------------------------------------------------------------------------

@@ -95,7 +95,9 @@ class DiagonalObject:
 class DiagonalPlan(FoldPlan):
     """The diagonal expert's knobs: which particle to grasp and from where.
 
-    The picker aims ``approach`` (picker - particle, m) off particle (row ny - 1 - inset, col 0):
+    ``inset`` and ``col_inset`` count rows and columns of the default grid (DEFAULT_CLOTH_RESOLUTION) and are
+    scaled to the grid in use (:func:`grasp_particle`), so the expert grasps the same point of the cloth at
+    every resolution. The picker aims ``approach`` (picker - particle, m) off particle (row ny - 1 - inset, col 0):
     outside the -x edge and towards +z, so that the picker trails the particle it carries. The
     picker's bounds (x <= 0.278, z >= -0.35) are inside the cloth's far corner (0.372, -0.372),
     so a picker straight above the particle would leave it ~9 cm short of its mirror. Whichever
@@ -128,6 +130,17 @@ UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), h
                              grasp_tol=0.015)
 # the layer lands over the pin box: release higher
 PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0, press=0.012)
+
+
+def grasp_particle(plan: DiagonalPlan, nx: int, ny: int) -> int:
+    """Index of the particle ``plan.inset`` rows in from the far edge and ``plan.col_inset`` columns in from the
+    -x edge, both counted on the default grid and scaled to this one (the side is fixed, the spacing is
+    side / (n - 1)). Counted on the grid in use, the 120 x 120 expert aimed 3x nearer the corner, and that
+    point's mirror lies outside the picker's bounds."""
+    d = DEFAULT_CLOTH_RESOLUTION - 1
+    row = ny - 1 - round(plan.inset * (ny - 1) / d)
+    col = round(plan.col_inset * (nx - 1) / d)
+    return row * nx + col
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,7 +235,7 @@ class ClothFoldDiagonal(Task):
         if plan is None:
             plan = PINNED_PLAN if self.spec.object.pinned else UNPINNED_PLAN
         nx, ny = self.nx, self.ny
-        g = jnp.asarray([(ny - 1 - plan.inset) * nx + plan.col_inset])   # the particle the approach aims at
+        g = jnp.asarray([grasp_particle(plan, nx, ny)])   # the particle the approach aims at
         approach = jnp.asarray(plan.approach, jnp.float32)
 
         def grasp_fn(env_state):
