@@ -125,6 +125,25 @@ def test_retrace_guard():
         guarded.lower(runner, jax.tree.map(lambda x: x[:5], params))
 
 
+def test_offline_entropy_weight_makes_the_offline_phase_awacs():
+    """With offline_entropy_weight 0, DMfD's offline phase is AWAC's update for update (the presets differ only
+    by w_E there): the same networks after it, bit for bit; with DMfD's own w_E they differ."""
+    def offline_state(algo, **kw):
+        c = small_config(algo=algo, num_seeds=1, offline_updates=30, **kw)
+        env, params, demos = probe_setup(c)
+        return jax.jit(make_train(c, env, params, demos).init)(jax.random.PRNGKey(3), params, demos).agent
+
+    awac = offline_state("awac")
+    same = offline_state("dmfd", offline_entropy_weight=0.0)
+    own = offline_state("dmfd")
+    chex.assert_trees_all_equal(same.actor_params, awac.actor_params)
+    chex.assert_trees_all_equal(same.critic_params, awac.critic_params)
+    assert any(bool(jnp.any(a != b)) for a, b in zip(jax.tree.leaves(own.actor_params),
+                                                      jax.tree.leaves(awac.actor_params), strict=True))
+    with pytest.raises(ValueError, match="offline_entropy_weight must be in"):
+        small_config(offline_entropy_weight=1.5)
+
+
 def test_bitwise_resume(tmp_path):
     c = small_config(total_env_steps=800, chunk_env_steps=200, checkpoint_every=200)
     env, params, demos = probe_setup(c)

@@ -85,6 +85,11 @@ class TrainConfig:
     offline_updates: int | None = None
     """Gradient updates of the agent's own loss on the demo rows alone before the first env step (AWAC's
     offline phase; None: the budget's; the paper has none, 0)."""
+    offline_entropy_weight: float | None = None
+    """w_E of the actor loss during the offline phase only (None: the agent's own ``entropy_weight``). With
+    0 the phase is AWAC's: on demo rows alone the critic has seen no other action, and the entropy term's
+    -Q(s, a~) pushes the policy towards actions where the critic extrapolates (AWAC's argument for weighting
+    the buffer's actions instead); online, the agent's own w_E applies."""
     demo_copies: int = 1
     """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
@@ -297,6 +302,8 @@ def check_config(c: TrainConfig) -> None:
         raise ValueError(f"demo_noise must be in [0, 1] (a std of the normalised action), got {c.demo_noise}")
     if c.reward_norm and not c.use_demos:
         raise ValueError("reward_norm takes its scale from the demos: it needs use_demos")
+    if c.offline_entropy_weight is not None and not 0.0 <= c.offline_entropy_weight <= 1.0:
+        raise ValueError(f"offline_entropy_weight must be in [0, 1], got {c.offline_entropy_weight}")
     if c.offline_updates > 0 and not c.use_demos:
         raise ValueError("offline_updates train on the demo rows: they need use_demos")
     if not 0.0 <= c.rsi_prob <= 1.0:

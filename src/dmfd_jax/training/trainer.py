@@ -135,6 +135,11 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         check_demos(demos, env)
     eval_env = env if eval_env is None else eval_env
     agent = make_agent(c.agent, env.action_dim, c.obs_mode == "image")
+    # the offline phase may use another w_E (TrainConfig.offline_entropy_weight): the same networks and state
+    offline_agent = agent
+    if c.offline_entropy_weight is not None and c.offline_entropy_weight != c.agent.entropy_weight:
+        offline_agent = make_agent(dataclasses.replace(c.agent, entropy_weight=c.offline_entropy_weight),
+                                   env.action_dim, c.obs_mode == "image")
     # DrQ / CURL draw their own views of the raw images inside the update
     buffer = make_buffer(c.buffer_capacity, protect_demos=c.protect_demos,
                          crop_pad=0 if agent_augments(c.agent) else c.crop_pad, per_sample_crop=c.per_sample_crop)
@@ -165,7 +170,8 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
 
             agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
         if c.offline_updates > 0:  # AWAC's offline phase: the agent's own loss on the demo rows alone
-            agent_state, _ = _update_steps(agent_state, buf, jax.random.fold_in(k_agent, 2), c.offline_updates)
+            agent_state, _ = _update_steps(agent_state, buf, jax.random.fold_in(k_agent, 2), c.offline_updates,
+                                           offline_agent)
         if demo_rows is not None:
             probe, probe_return = probe_rows(demo_rows, c.agent.gamma)
         else:  # no demos: a placeholder of the same kind (keeps the checkpoint layout fixed); never read
@@ -174,8 +180,8 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
                            env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(e, jnp.float32),
                            rsi_episode=jnp.zeros(e, bool), probe=probe, probe_return=probe_return)
 
-    def _update_steps(agent_state, buf, key, n: int):
-        """``n`` gradient steps; the buffer is read-only here (closed over, not carried)."""
+    def _update_steps(agent_state, buf, key, n: int, agent=agent):
+        """``n`` gradient steps of ``agent``'s update; the buffer is read-only here (closed over, not carried)."""
 
         # BC: the filled part seen by sample() is the protected demo rows (online rows are never drawn)
         src = buf.replace(size=buf.protected) if demo_only else buf
