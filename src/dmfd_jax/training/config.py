@@ -86,10 +86,11 @@ class TrainConfig:
     """Gradient updates of the agent's own loss on the demo rows alone before the first env step (AWAC's
     offline phase; None: the budget's; the paper has none, 0)."""
     offline_entropy_weight: float | None = None
-    """w_E of the actor loss during the offline phase only (None: the agent's own ``entropy_weight``). With
-    0 the phase is AWAC's: on demo rows alone the critic has seen no other action, and the entropy term's
-    -Q(s, a~) pushes the policy towards actions where the critic extrapolates (AWAC's argument for weighting
-    the buffer's actions instead); online, the agent's own w_E applies."""
+    """w_E of the actor loss during the offline phase only (None: the budget's, which sets it for DMfD only,
+    else the agent's own ``entropy_weight``; the 'cpu' budget's Straighten Rope: 0). With 0 the phase is
+    AWAC's: on demo rows alone the critic has seen no other action, and the entropy term's -Q(s, a~) pushes
+    the policy towards actions where the critic extrapolates (AWAC's argument for weighting the buffer's
+    actions instead); online, the agent's own w_E applies."""
     demo_copies: int = 1
     """Each demo transition is put this many times in the buffer (the paper's ablation: 100 episodes x 80)."""
     demos_path: str | None = None
@@ -174,10 +175,13 @@ _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, dem
 # cloth, the run is its offline phase and one short online chunk: at this budget the critic does not fit (its loss
 # grows, the advantage weights collapse onto a few rows) and a longer online phase moves the policy away from the
 # demos; the minutes go to the demos and to offline updates instead (the score rose with both; doubling the demos
-# without more updates lowered it: experiments/results/learning_cpu_rope_budget.json).
+# without more updates lowered it: experiments/results/learning_cpu_rope_budget.json). DMfD's offline phase is
+# AWAC's (offline_entropy_weight 0): with its entropy term there DMfD scored below AWAC over 3 and 5 seeds
+# (learning_cpu_rope_5seeds.json), without it level with AWAC (learning_cpu.json). The cloth tasks keep the
+# term (their DMfD rows meet their targets with it; without it they are not measured).
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=768,
                                               demo_noise=0.2, demo_noise_holding=True, offline_updates=20_000,
-                                              eval_every=0),
+                                              offline_entropy_weight=0.0, eval_every=0),
                       "cloth_fold": _CPU_CLOTH_FOLD, "cloth_fold_diag": _CPU_CLOTH_DIAG,
                       "cloth_fold_diag_pinned": _CPU_CLOTH_DIAG, "cloth_fold_diag_unpinned": _CPU_CLOTH_DIAG}
 
@@ -224,6 +228,10 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
         fill["reward_norm"] = b["reward_norm"] and uses_demos
     if config.offline_updates is None and "offline_updates" in b:
         fill["offline_updates"] = b["offline_updates"] if uses_demos else 0
+    # only where the preset mixes both actor terms (DMfD): AWAC has no entropy term, SAC-LfD no other
+    w_e = preset.agent.get("entropy_weight", 0.0)
+    if config.offline_entropy_weight is None and "offline_entropy_weight" in b and 0.0 < w_e < 1.0:
+        fill["offline_entropy_weight"] = b["offline_entropy_weight"]
     for name in ("eval_every", "eval_episodes", "chunk_env_steps", "num_envs"):
         if getattr(config, name) is None:
             fill[name] = b[name]
