@@ -157,7 +157,8 @@ def test_diagonal_p_hat_is_comparable_across_resolutions():
 @pytest.mark.parametrize("pinned", [False, True])
 def test_diagonal_expert_aims_at_the_same_point_of_the_cloth_at_every_resolution(pinned):
     """The plan's insets count rows of the default grid: at 60 and 120 per side the grasped particle lies where
-    it lies at 40, within half a spacing of the grid in use (counted on the 120 grid, it was 6 cm off)."""
+    it lies at 40, within half a spacing of the grid in use (counted on the 120 grid, it was 6 cm off); its drop
+    gap counts the default grid's radii."""
     from dmfd_jax.tasks import cloth_fold_diag as cfd
 
     plan = cfd.PINNED_PLAN if pinned else cfd.UNPINNED_PLAN
@@ -170,6 +171,10 @@ def test_diagonal_expert_aims_at_the_same_point_of_the_cloth_at_every_resolution
     assert cfd.grasp_particle(plan, 40, 40) == (40 - 1 - plan.inset) * 40 + plan.col_inset  # the tuned grid's
     for n in (60, 120):
         assert np.abs(where[n][0] - where[40][0]).max() <= 0.5 * where[n][1] + 1e-9, n
+    # and releases from the same height (the self radius is the spacing): the tuned grid's bit for bit
+    assert cfd.default_grid_scale(40) == 1.0
+    for n in (60, 120):
+        assert abs(cfd.default_grid_scale(n) * where[n][1] - where[40][1]) < 1e-9, n
 
 
 # ------------------------------------------------------------------------------------------

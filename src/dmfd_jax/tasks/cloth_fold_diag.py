@@ -97,9 +97,10 @@ class DiagonalPlan(FoldPlan):
 
     ``inset`` and ``col_inset`` count rows and columns of the default grid (DEFAULT_CLOTH_RESOLUTION) and are
     scaled to the grid in use (:func:`grasp_particle`), so the expert grasps the same point of the cloth at
-    every resolution. The picker aims ``approach`` (picker - particle, m) off particle (row ny - 1 - inset, col 0):
-    outside the -x edge and towards +z, so that the picker trails the particle it carries. The
-    picker's bounds (x <= 0.278, z >= -0.35) are inside the cloth's far corner (0.372, -0.372),
+    every resolution; ``drop_gap`` counts self radii of the default grid (:func:`default_grid_scale`), so it
+    releases from the same height. The picker aims ``approach`` (picker - particle, m) off particle
+    (row ny - 1 - inset, col 0): outside the -x edge and towards +z, so that the picker trails the particle it
+    carries. The picker's bounds (x <= 0.278, z >= -0.35) are inside the cloth's far corner (0.372, -0.372),
     so a picker straight above the particle would leave it ~9 cm short of its mirror. Whichever
     particle is the nearest (and so grasped), the fold carries it onto its own mirror.
     """
@@ -107,7 +108,7 @@ class DiagonalPlan(FoldPlan):
     inset: int = 3
     col_inset: int = 0                        # the grasped particle's column
     approach: tuple = (-0.037, 0.043, 0.022)
-    drop_gap: float = 1.0                     # end height over the mirror particle, x self radius
+    drop_gap: float = 1.0                     # end height over the mirror particle, x default grid's self radius
     crease: float = 0.0                       # end short of the mirror particle, grid spacings
     speed: float = 0.035
     hover: float = 0.2
@@ -130,6 +131,12 @@ UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), h
                              grasp_tol=0.015)
 # the layer lands over the pin box: release higher
 PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0, press=0.012)
+
+
+def default_grid_scale(n: int) -> float:
+    """The default grid's spacing over the spacing of a grid of ``n`` per side (the side is fixed): 1.0 at the
+    default, 3.05 at 120 x 120. Lengths the plan counts in grid units are multiplied by it."""
+    return (n - 1) / (DEFAULT_CLOTH_RESOLUTION - 1)
 
 
 def grasp_particle(plan: DiagonalPlan, nx: int, ny: int) -> int:
@@ -250,7 +257,8 @@ class ClothFoldDiagonal(Task):
             mirror = (held % nx) * nx + held // nx
             qg, qm = take(q, held), take(q, mirror)
             offset = env_state.sim.picker_q - qg
-            gap = plan.drop_gap * env_state.model.self_radius[:, None, None]
+            # counted on the default grid (the 120 grid's radius is a third of it: it released from a third as high)
+            gap = plan.drop_gap * default_grid_scale(nx) * env_state.model.self_radius[:, None, None]
             # short of the mirror particle by the cloth the crease takes up (see ClothFold.expert)
             span = (qm - qg).at[..., 1].set(0.0)
             unit = span / jnp.maximum(jnp.linalg.norm(span, axis=-1, keepdims=True), 1e-6)
