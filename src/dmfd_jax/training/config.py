@@ -83,8 +83,8 @@ class TrainConfig:
     and the critic fits within a short run (None: the budget's; the paper keeps the raw x50 rewards). Needs
     demos; p_hat is unchanged."""
     offline_updates: int | None = None
-    """Gradient updates of the agent's own loss on the demo rows alone before the first env step (AWAC's
-    offline phase; None: the budget's; the paper has none, 0)."""
+    """Gradient updates of the agent's own loss (its w_E: ``offline_entropy_weight``) on the demo rows alone
+    before the first env step (AWAC's offline phase; None: the budget's; the paper has none, 0)."""
     offline_entropy_weight: float | None = None
     """w_E of the actor loss during the offline phase only (None: the budget's, which sets it for DMfD only,
     else the agent's own ``entropy_weight``; the 'cpu' budget's Straighten Rope: 0). With 0 the phase is

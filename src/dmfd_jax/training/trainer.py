@@ -169,7 +169,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
             from ..agents.bc import bc_pretrain
 
             agent_state, _ = bc_pretrain(agent, agent_state, demo_rows, jax.random.fold_in(k_agent, 1))
-        if c.offline_updates > 0:  # AWAC's offline phase: the agent's own loss on the demo rows alone
+        if c.offline_updates > 0:  # AWAC's offline phase: the agent's loss (w_E: offline_entropy_weight) on demos
             agent_state, _ = _update_steps(agent_state, buf, jax.random.fold_in(k_agent, 2), c.offline_updates,
                                            offline_agent)
         if demo_rows is not None:
