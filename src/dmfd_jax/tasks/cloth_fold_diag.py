@@ -141,12 +141,11 @@ def default_grid_scale(n: int) -> float:
 
 def grasp_particle(plan: DiagonalPlan, nx: int, ny: int) -> int:
     """Index of the particle ``plan.inset`` rows in from the far edge and ``plan.col_inset`` columns in from the
-    -x edge, both counted on the default grid and scaled to this one (the side is fixed, the spacing is
-    side / (n - 1)). Counted on the grid in use, the 120 x 120 expert aimed 3x nearer the corner, and that
-    point's mirror lies outside the picker's bounds."""
-    d = DEFAULT_CLOTH_RESOLUTION - 1
-    row = ny - 1 - round(plan.inset * (ny - 1) / d)
-    col = round(plan.col_inset * (nx - 1) / d)
+    -x edge, both counted on the default grid and scaled to this one (:func:`default_grid_scale`). Counted on
+    the grid in use, the 120 x 120 expert aimed 3x nearer the corner, and that point's mirror lies outside the
+    picker's bounds."""
+    row = ny - 1 - round(plan.inset * default_grid_scale(ny))
+    col = round(plan.col_inset * default_grid_scale(nx))
     return row * nx + col
 
 
