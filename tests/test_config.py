@@ -138,7 +138,8 @@ def test_resolve_config_checks_env_overrides_against_the_spec_and_keeps_a_tuple(
     assert one.env_overrides == c.env_overrides
     for bad, match in ((("object.resolutoin=12",), "unknown field"), (("object.resolution=",), "dotted.field"),
                        (("object.resolution=1", "object.resolution=2"), "twice"),
-                       (('description="open',), "not a TOML value")):
+                       (('description="open',), "not a TOML value"), (12, "env overrides must be"),
+                       ({"object.resolution": 12}, "env overrides must be")):  # --set env_overrides=12; a dict
         with pytest.raises(ValueError, match=match):
             resolve_config(TrainConfig(env="cloth_fold_diag", budget="cpu", env_overrides=bad))
     with pytest.raises(ValueError, match="test env"):

@@ -250,6 +250,25 @@ def test_bad_input(cache):
         dgym.make_vec("rope", 2)
 
 
+def test_overrides_take_the_forms_train_config_takes(cache):
+    # what make train SET=... takes (one "field=value" string, or a list / tuple of them as a saved config.json
+    # gives them) builds the env the dict does, through the config's own parser; a malformed one is one ValueError
+    kw = dict(bank_size=4, cache_dir=str(cache))
+    for form in (SMALL, "object.resolution=8", ["object.resolution=8"], ("object.resolution = 8",)):
+        vec = dgym.make_vec("dmfd_jax/ClothFoldDiagonal-v0", 1, overrides=form, **kw)
+        assert (vec.functional_env[0].task.nx, vec.functional_env[0].task.ny) == (8, 8), form
+    single = gymnasium.make("dmfd_jax/ClothFoldDiagonal-v0", overrides="object.resolution=8", **kw)
+    assert single.unwrapped.functional_env[0].task.nx == 8
+    assert dgym.spec_overrides("object.resolution=8") == dgym.spec_overrides(["object.resolution=8"]) == SMALL
+    for bad, match in (("object.resolution", "dotted.field=value"), (["object.resolution=8", "object.resolution=9"],
+                       "given twice"), ('description="open', "not a TOML value"), (8, "env overrides must be"),
+                       ("object.resolutoin=8", "unknown field")):
+        with pytest.raises(ValueError, match=match):
+            dgym.make_vec("cloth_fold_diag", 1, overrides=bad, **kw)
+        with pytest.raises(ValueError, match=match):
+            dgym.DmfdEnv("cloth_fold_diag", overrides=bad, **kw)
+
+
 def test_single_env_episode_end(cache):
     env = dgym.DmfdEnv("straighten_rope", horizon=2, **kwargs("straighten_rope", cache))
     with pytest.raises(RuntimeError, match="reset"):

@@ -26,7 +26,7 @@ from helpers import load_script
 
 from dmfd_jax.agents.dmfd import ALGOS
 from dmfd_jax.sweeps import ablations, table
-from dmfd_jax.sweeps.sweep import SweepConfig, method_config, methods, parse_overrides, plan
+from dmfd_jax.sweeps.sweep import SweepConfig, method_config, methods, parse_overrides, plan, results_header
 from dmfd_jax.training.inputs import make_env
 from dmfd_jax.training.trainer import make_train
 
@@ -158,6 +158,89 @@ def test_sweep_takes_env_overrides_through_set_and_checks_them_before_training()
     bad = dataclasses.replace(s, overrides=parse_overrides(['env_overrides=["object.resolutoin=12"]']))
     with pytest.raises(ValueError, match="unknown field"):
         plan(bad)
+
+
+def test_table_labels_runs_that_differ_only_by_env_overrides_as_two_settings(tmp_path, capsys):
+    # the same task, method and length with and without object.resolution=120: two rows, each pooled over its own
+    # runs, the overridden one labelled with its overrides (in the Markdown, the CSV and the sweep's results);
+    # the other keeps the label it always had
+    def results(overrides, phat):
+        return {"format": "dmfd_jax.sweep/1", "env": "cloth_fold_diag", "obs_mode": "image",
+                "methods": {"dmfd": {"algo": "dmfd", "config": {"env_overrides": overrides},
+                                     "final": {"env_steps": 8, "phat": phat}}}}
+
+    for name, over, phat in (("plain", [], [[0.1, 0.2]]), ("res120", ["object.resolution=120"], [[0.7, 0.9]])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(results(over, phat)))
+    md = load_script("make_table").main([str(tmp_path), "--out", str(tmp_path / "t1")])
+    plain = next(line for line in md.splitlines() if line.startswith("| Cloth Fold Diagonal Unpinned, image | DMfD"))
+    res120 = next(line for line in md.splitlines()
+                  if line.startswith("| Cloth Fold Diagonal Unpinned, image [object.resolution=120] | DMfD"))
+    assert "0.150 ± 0.050" in plain and "0.800 ± 0.100" in res120 and "| 0.940 ± 0.035 |" in res120  # the paper's
+    settings = [r["setting"] for r in csv.DictReader(io.StringIO((tmp_path / "t1.csv").read_text()))]
+    assert settings == ["Cloth Fold Diagonal Unpinned, image", "Cloth Fold Diagonal Unpinned, image "
+                        "[object.resolution=120]"]
+    full = table.table_rows(table.load_records([str(tmp_path)]), include_paper_only=True)
+    assert [r.method for r in full if r.env_overrides] == ["dmfd"]  # the paper-only entries once, in the spec's
+    # a learning results file: a run on the overridden task is another setting, not a shorter run left out
+    run = {"env": "straighten_rope", "obs_mode": "state", "algo": "dmfd", "env_steps": 1000,
+           "per_seed_final_p_hat": [0.5], "per_episode_p_hat": [[0.4, 0.6]]}
+    other = {**run, "env_steps": 500, "env_overrides": ["object.num_particles=21"], "per_episode_p_hat": [[0.0]]}
+    (tmp_path / "learning.json").write_text(json.dumps([run, other]))
+    rows = table.table_rows(table.load_records([str(tmp_path / "learning.json")]))
+    assert "left out" not in capsys.readouterr().err
+    assert [(r.setting, r.env_steps) for r in rows] == [
+        ("Straighten Rope, state", 1000), ("Straighten Rope, state [object.num_particles=21]", 500)]
+    with pytest.raises(ValueError, match="expected a list"):  # a bare string would label one item per character
+        table.table_rows([{"env": "probe", "obs_mode": "state", "method": "dmfd", "phat": [0.1],
+                           "env_overrides": "object.resolution=120"}])
+    # the sweep's own results carry them too (its header, before any method is trained)
+    s = SweepConfig(env="cloth_fold_diag", methods=("dmfd",), budget="cpu",
+                    overrides=parse_overrides(["env_overrides=object.resolution=12"]))
+    head = results_header(s, plan(s), None)
+    assert head["setting"] == "Cloth Fold Diagonal Unpinned, state [object.resolution=12]"
+    assert head["env_overrides"] == ["object.resolution=12"]
+    plain_head = results_header(dataclasses.replace(s, overrides=()), plan(dataclasses.replace(s, overrides=())), None)
+    assert plain_head["setting"] == "Cloth Fold Diagonal Unpinned, state" and plain_head["env_overrides"] == []
+
+
+def test_notebook_takes_env_overrides_and_passes_them_as_the_cli_does(monkeypatch):
+    """The notebook's parameter cell names env_overrides and its sweep cell puts them into the SweepConfig as
+    ``--set env_overrides=...`` does: both cells executed as written, with run_sweep replaced by a recorder (the
+    notebook's whole run is the test above, on the probe env, which has no spec to override)."""
+    import types
+
+    import nbformat
+
+    from dmfd_jax.sweeps import sweep as sweep_lib
+
+    nb = nbformat.read(os.path.join(ROOT, "experiments", "sweep.ipynb"), as_version=4)
+    nbformat.validate(nb)
+    params_cell, sweep_cell = [c.source for c in nb.cells if c.cell_type == "code"][:2]
+    assert "env_overrides=" in params_cell and "run_sweep(config" in sweep_cell
+    seen = []
+    monkeypatch.setattr(sweep_lib, "run_sweep", lambda s, command=None: seen.append(s) or types.SimpleNamespace(
+        path=None))
+
+    def notebook_config(**params):
+        monkeypatch.setenv("DMFD_SWEEP_PARAMS", json.dumps({"env": "cloth_fold_diag", "out_dir": None, **params}))
+        ns: dict = {}  # the notebook's own cells, in one namespace as the kernel runs them
+        exec(params_cell, ns)
+        exec(sweep_cell, ns)
+        return seen[-1]
+
+    for form in (["object.resolution=12"], "object.resolution=12"):  # a list, or one item, as TrainConfig takes
+        s = notebook_config(env_overrides=form)
+        assert {c.env_overrides for _, c in plan(s)} == {("object.resolution=12",)}, form
+    cli = SweepConfig(env="cloth_fold_diag", methods=("dmfd", "awac"), num_seeds=2, budget="cpu", total_env_steps=1000,
+                      eval_every=500, eval_episodes=5, final_eval_episodes=10,
+                      overrides=parse_overrides(["demo_episodes=8", "agent.hidden_dim=128",
+                                                 'env_overrides=["object.resolution=12"]']),
+                      out_dir=None)
+    assert notebook_config(env_overrides=["object.resolution=12"]) == cli  # what --set gives, field for field
+    assert "env_overrides" not in dict(notebook_config().overrides)  # the default: the task as its spec has it
+    with pytest.raises(ValueError, match="unknown field"):
+        plan(notebook_config(env_overrides=["object.resolutoin=12"]))
 
 
 def _table_i_tex(tex: str) -> str:

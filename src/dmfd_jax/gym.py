@@ -76,6 +76,7 @@ import numpy as np
 
 from . import env as dmfd_env
 from .tasks.base import tree_where
+from .tasks.spec import override_items, parse_overrides
 
 IDS = {
     "dmfd_jax/StraightenRope-v0": "straighten_rope",
@@ -209,11 +210,23 @@ def _resolve_device(device):
     raise TypeError(f"device must be a jax.Device, a string such as 'cpu' or 'gpu:0', or None; got {device!r}")
 
 
+def spec_overrides(overrides) -> dict | None:
+    """``overrides`` as the dict :func:`dmfd_jax.env.make` takes: a dict (or None) as it is, and the forms
+    TrainConfig.env_overrides takes (``"object.resolution=120"`` or a tuple / list of such items) read by the
+    normaliser and parser the config's check uses (:mod:`dmfd_jax.tasks.spec`), so a Gymnasium env and a
+    training run accept the same strings. One-line ValueError for a malformed item or another type."""
+    if overrides is None or isinstance(overrides, dict):
+        return overrides
+    return parse_overrides(override_items(overrides))
+
+
 class _Core:
     """The functional env, its params and state on one device, the JAX key stream, and conversions."""
 
     def __init__(self, name: str, num_envs: int, obs_mode: str, seed, render_size: int, device, **make_kwargs):
         _check_choice("obs_mode", obs_mode, OBS_MODES)
+        if "overrides" in make_kwargs:  # before the env is built: a malformed item costs no bank
+            make_kwargs["overrides"] = spec_overrides(make_kwargs["overrides"])
         if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if isinstance(render_size, bool) or not isinstance(render_size, numbers.Integral) or render_size < 1:
@@ -372,13 +385,15 @@ class DmfdVectorEnv(gymnasium.vector.VectorEnv):
 def make_vec(name: str, num_envs: int = 1, obs_mode: str = "state", seed: int | None = None, *,
              render_mode: str | None = None, render_size: int = 128, output: str = "numpy", device=None,
              horizon: int | None = None, backend: str = "warp", bank_size: int | None = None, cache_dir=None,
-             overrides: dict | None = None, max_episode_steps: int | None = None) -> DmfdVectorEnv:
+             overrides: dict | str | list | tuple | None = None, max_episode_steps: int | None = None) -> DmfdVectorEnv:
     """A Gymnasium vector env of ``num_envs`` environments of task ``name`` (an env name such as
     ``"straighten_rope"`` or a registered id such as ``"dmfd_jax/StraightenRope-v0"``).
 
     ``seed`` seeds the first ``reset()`` that is given none; ``horizon`` (or Gymnasium's
     ``max_episode_steps``, the same thing), ``backend``, ``bank_size``, ``cache_dir`` and ``overrides``
     go to :func:`dmfd_jax.env.make`; ``device`` ("cpu", "gpu:0" or a ``jax.Device``) holds the envs.
+    ``overrides``: a dict ``{"object.resolution": 16}`` or what ``make train SET=...`` takes
+    (``"object.resolution=16"`` or a list of such items; see :func:`spec_overrides`).
     """
     if max_episode_steps is not None:
         if horizon is not None and horizon != max_episode_steps:
@@ -401,7 +416,7 @@ class DmfdEnv(gymnasium.Env):
 
     def __init__(self, name: str, obs_mode: str = "state", render_mode: str | None = None, render_size: int = 128,
                  device=None, horizon: int | None = None, backend: str = "warp", bank_size: int | None = None,
-                 cache_dir=None, overrides: dict | None = None, seed: int | None = None):
+                 cache_dir=None, overrides: dict | str | list | tuple | None = None, seed: int | None = None):
         _check_choice("render_mode", render_mode, (None, "rgb_array"))
         self._core = _Core(IDS.get(name, name), 1, obs_mode, seed, render_size, device, horizon=horizon,
                            backend=backend, bank_size=bank_size, cache_dir=cache_dir, overrides=overrides)
@@ -463,4 +478,4 @@ def register_envs() -> None:
 register_envs()
 
 __all__ = ["IDS", "OBS_MODES", "OUTPUTS", "DmfdEnv", "DmfdVectorEnv", "check_action", "check_seed", "make_vec",
-           "register_envs"]
+           "register_envs", "spec_overrides"]

@@ -55,7 +55,8 @@ def plot_learning_curves(results: dict, path: str, title: str | None = None, exp
     ax.set_xlabel("env steps")
     ax.set_ylabel(r"normalized performance $\hat{p}(H)$")
     n = results.get("num_seeds")
-    ax.set_title(title or f"{setting_label(env, obs)}" + (f" ({n} seeds, mean ± 1 std)" if n else ""))
+    setting = setting_label(env, obs, results.get("env_overrides", ()))  # results before the field: none
+    ax.set_title(title or setting + (f" ({n} seeds, mean ± 1 std)" if n else ""))
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()

@@ -17,7 +17,7 @@
 
 The results JSON (``results.json``; no pickle)::
 
-    {"format": "dmfd_jax.sweep/1", "env", "obs_mode", "setting", "num_seeds", "command", "device",
+    {"format": "dmfd_jax.sweep/1", "env", "obs_mode", "env_overrides", "setting", "num_seeds", "command", "device",
      "sweep": {SweepConfig fields}, "wall_s",
      "methods": {name: {"algo", "ablation", "label", "same_run_as", "config": {resolved TrainConfig},
                         "curve": [{"env_steps", "phat": [seed][episode]}, ...],
@@ -259,16 +259,24 @@ def _write(path: str, results: dict) -> None:
     os.replace(tmp, path)  # a crash mid-write never leaves a truncated results.json
 
 
+def results_header(s: SweepConfig, entries: list[tuple[str, TrainConfig]], command: str | None) -> dict:
+    """results.json before any method has run. The setting's label carries the task-spec overrides (every
+    method's: they come from SweepConfig.overrides, and no ablation sets them), so that two sweeps that differ
+    only by them do not print as one setting."""
+    env_overrides = entries[0][1].env_overrides
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return {"format": FORMAT, "env": s.env, "obs_mode": s.obs_mode, "env_overrides": list(env_overrides),
+            "setting": setting_label(s.env, s.obs_mode, env_overrides), "num_seeds": s.num_seeds, "command": command,
+            "device": device_info(), "started": started, "sweep": dataclasses.asdict(s), "methods": {}}
+
+
 def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepResult:
     """Train and evaluate every method of ``s`` (see the module docstring); ``command`` is recorded
     in the JSON. ``log(str)`` reports progress (None: silent)."""
     log = log or (lambda *_: None)
     entries = plan(s)
     t_start = time.perf_counter()
-    results = {"format": FORMAT, "env": s.env, "obs_mode": s.obs_mode, "setting": setting_label(s.env, s.obs_mode),
-               "num_seeds": s.num_seeds, "command": command, "device": device_info(),
-               "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               "sweep": dataclasses.asdict(s), "methods": {}}
+    results = results_header(s, entries, command)
     path = None
     if s.out_dir:
         os.makedirs(s.out_dir, exist_ok=True)
@@ -376,4 +384,4 @@ def load_results(path: str) -> dict:
 
 
 __all__ = ["FORMAT", "Policy", "SweepConfig", "SweepResult", "check_overrides", "device_info", "evaluation_records",
-           "load_results", "method_config", "methods", "parse_overrides", "plan", "run_sweep"]
+           "load_results", "method_config", "methods", "parse_overrides", "plan", "results_header", "run_sweep"]

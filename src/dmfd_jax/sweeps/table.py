@@ -6,6 +6,9 @@ An *evaluation record* is one trained seed's final evaluation (what :mod:`dmfd_j
 
     {"env": "straighten_rope", "obs_mode": "state", "method": "dmfd", "seed": 0, "phat": [0.91, ...]}
 
+with ``"env_overrides": ["object.resolution=120", ...]`` where the run replaced task-spec fields
+(TrainConfig.env_overrides): such a run is a setting of its own, labelled with its overrides.
+
     rows = table_rows(records)          # one Row per (setting, method), paper order first
     print(to_markdown(rows)); open("table.csv", "w").write(to_csv(rows))
 
@@ -114,9 +117,22 @@ def method_label(method: str, obs_mode: str) -> str:
     return METHOD_LABELS.get(method, method)
 
 
-def setting_label(env: str, obs_mode: str) -> str:
+def setting_label(env: str, obs_mode: str, env_overrides=()) -> str:
+    """'Cloth Fold Diagonal Unpinned, image', with the run's task-spec overrides where it has any
+    ('... [object.resolution=120]'): two runs that differ only by them must not print as one setting."""
     env = ENV_ALIASES.get(env, env)
-    return f"{ENV_LABELS.get(env, env)}, {obs_mode}"
+    label = f"{ENV_LABELS.get(env, env)}, {obs_mode}"
+    return f"{label} [{', '.join(env_overrides)}]" if env_overrides else label
+
+
+def record_overrides(r: dict) -> tuple[str, ...]:
+    """A record's env overrides as a tuple (records written before the field existed have none); one-line
+    ValueError for anything but a list of strings (a bare string would split into one item per character)."""
+    items = r.get("env_overrides") or ()
+    if not isinstance(items, (list, tuple)) or not all(isinstance(x, str) for x in items):
+        raise ValueError(f"record of {r.get('method', r.get('algo'))} on {r.get('env')} has env_overrides {items!r}, "
+                         "expected a list of 'field=value' strings")
+    return tuple(items)
 
 
 def paper_stats(env: str, obs_mode: str, method: str) -> dict | None:
@@ -141,10 +157,12 @@ class Row:
     """Training env steps per seed behind our numbers (the paper's: 3M state, 1M image)."""
     episodes: int | None = None
     """Evaluation episodes per seed when every seed has the same number (None otherwise)."""
+    env_overrides: tuple[str, ...] = ()
+    """The task-spec fields the runs replaced (TrainConfig.env_overrides); () for the task as its spec has it."""
 
     @property
     def setting(self) -> str:
-        return setting_label(self.env, self.obs_mode)
+        return setting_label(self.env, self.obs_mode, self.env_overrides)
 
     @property
     def label(self) -> str:
@@ -166,40 +184,42 @@ def check_record(r: dict) -> None:
 
 
 def table_rows(records, include_paper_only: bool = False) -> list[Row]:
-    """Group the records by (env, obs_mode, method) and pool each group's p_hat values.
+    """Group the records by (env, obs_mode, env_overrides, method) and pool each group's p_hat values.
 
-    Order: the paper's settings in Table I's order, then other settings by name; within a
-    setting, the paper's columns in order, then the other methods as they first appear.
-    ``include_paper_only`` adds the paper's entries we have no records for (e.g. the expert, or a
-    whole setting), so the output is the full Table I with our numbers filled in where they exist."""
-    groups: dict[tuple[str, str, str], list] = {}
+    Order: the paper's settings in Table I's order, then other settings by name, each setting's
+    overridden variants right after it; within a setting, the paper's columns in order, then the other
+    methods as they first appear. The paper's numbers stand beside an overridden variant's too (the same
+    task and method; its label shows what differs). ``include_paper_only`` adds the paper's entries we
+    have no records for (e.g. the expert, or a whole setting) to the settings as their specs have them,
+    so the output is the full Table I with our numbers filled in where they exist."""
+    groups: dict[tuple[str, str, tuple[str, ...], str], list] = {}
     for r in records:
         check_record(r)
-        key = (ENV_ALIASES.get(r["env"], r["env"]), r["obs_mode"], r["method"])
+        key = (ENV_ALIASES.get(r["env"], r["env"]), r["obs_mode"], record_overrides(r), r["method"])
         groups.setdefault(key, []).append(r)
-    settings = list(dict.fromkeys((e, o) for e, o, _ in groups))
+    settings = list(dict.fromkeys((e, o, v) for e, o, v, _ in groups))
     if include_paper_only:
-        settings += [s for s in PAPER_SETTINGS if s not in settings]
+        settings += [(e, o, ()) for e, o in PAPER_SETTINGS if (e, o, ()) not in settings]
     order = {s: i for i, s in enumerate(PAPER_SETTINGS)}
-    settings.sort(key=lambda s: (order.get(s, len(order)), s))
+    settings.sort(key=lambda s: (order.get(s[:2], len(order)), s))  # () first: the spec's own setting
     rows = []
-    for env, obs in settings:
-        ours = [m for e, o, m in groups if (e, o) == (env, obs)]
-        paper = list(PAPER_TABLE_I.get((env, obs), {})) if include_paper_only else []
+    for env, obs, over in settings:
+        ours = [m for e, o, v, m in groups if (e, o, v) == (env, obs, over)]
+        paper = list(PAPER_TABLE_I.get((env, obs), {})) if include_paper_only and not over else []
         cols = list(PAPER_COLUMNS[obs]) if (env, obs) in PAPER_TABLE_I else []
         methods = [m for m in cols if m in ours or m in paper] + [m for m in ours if m not in cols]
         for m in methods:
-            recs = groups.get((env, obs, m), [])
+            recs = groups.get((env, obs, over, m), [])
             ours_stats = pooled_stats(np.concatenate([np.ravel(r["phat"]) for r in recs])) if recs else None
             steps = sorted({int(r["env_steps"]) for r in recs if r.get("env_steps") is not None})
             if len(steps) > 1:  # pooling runs of different lengths would mix two different results
-                raise ValueError(f"records of {m} on {setting_label(env, obs)} come from runs of different lengths "
-                                 f"({', '.join(map(str, steps))} env steps)")
+                raise ValueError(f"records of {m} on {setting_label(env, obs, over)} come from runs of different "
+                                 f"lengths ({', '.join(map(str, steps))} env steps)")
             lengths = {int(np.size(r["phat"])) for r in recs}
             rows.append(Row(env=env, obs_mode=obs, method=m, seeds=len(recs),
                             n=int(sum(np.size(r["phat"]) for r in recs)), ours=ours_stats,
                             paper=paper_stats(env, obs, m), env_steps=steps[0] if steps else None,
-                            episodes=lengths.pop() if len(lengths) == 1 else None))
+                            episodes=lengths.pop() if len(lengths) == 1 else None, env_overrides=over))
     return rows
 
 
@@ -254,10 +274,11 @@ RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its outp
 
 def _one_run_per_setting(data: list[dict], source: str) -> list[dict]:
     """A learning results file keeps several runs of one setting (other lengths, other cards): Table I takes
-    the longest of each (env, obs_mode, algo), the last listed among equals, and says which it left out, rather
-    than pooling different runs' seeds as one. Evaluation records (a sweep's) pass through."""
+    the longest of each (env, obs_mode, env_overrides, algo), the last listed among equals, and says which it left
+    out, rather than pooling different runs' seeds as one (a run on an overridden task is another setting, not a
+    shorter run of the spec's). Evaluation records (a sweep's) pass through."""
     def setting(r):
-        return r.get("env"), r.get("obs_mode", "state"), r.get("algo")
+        return r.get("env"), r.get("obs_mode", "state"), record_overrides(r), r.get("algo")
 
     runs = [r for r in data if "per_seed_final_p_hat" in r]
     keep: dict[tuple, dict] = {}
@@ -282,18 +303,21 @@ def _as_evaluation_records(r: dict, source: str) -> list[dict]:
               f"{r.get('env_steps')} env steps) has per-seed means only, no per-episode p_hat: left out",
               file=sys.stderr)
         return []
-    return [{"env": r["env"], "obs_mode": r.get("obs_mode", "state"), "method": r["algo"], "algo": r["algo"],
-             "seed": i, "env_steps": r["env_steps"], "phat": phat} for i, phat in enumerate(r["per_episode_p_hat"])]
+    return [{"env": r["env"], "obs_mode": r.get("obs_mode", "state"), "env_overrides": list(record_overrides(r)),
+             "method": r["algo"], "algo": r["algo"], "seed": i, "env_steps": r["env_steps"], "phat": phat}
+            for i, phat in enumerate(r["per_episode_p_hat"])]
 
 
 def evaluation_records(results: dict) -> list[dict]:
-    """One record per (method, trained seed) from a sweep's results (its ``final`` evaluation)."""
+    """One record per (method, trained seed) from a sweep's results (its ``final`` evaluation), with the env
+    overrides of the method's resolved config (results written before sweeps had a label for them have them too)."""
     out = []
     for name, m in results["methods"].items():
+        over = list(m.get("config", {}).get("env_overrides") or [])
         for seed, phat in enumerate(m["final"]["phat"]):
-            out.append({"env": results["env"], "obs_mode": results["obs_mode"], "method": name, "algo": m["algo"],
-                        "ablation": m.get("ablation"), "seed": seed, "env_steps": m["final"]["env_steps"],
-                        "phat": phat})
+            out.append({"env": results["env"], "obs_mode": results["obs_mode"], "env_overrides": over,
+                        "method": name, "algo": m["algo"], "ablation": m.get("ablation"), "seed": seed,
+                        "env_steps": m["final"]["env_steps"], "phat": phat})
     return out
 
 

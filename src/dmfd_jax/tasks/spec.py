@@ -220,6 +220,19 @@ def load(path: str | Path, object_types: dict[str, type]) -> TaskSpec:
     return from_dict(data, object_types, name=path.stem, source=str(path))
 
 
+def override_items(overrides) -> tuple[str, ...]:
+    """TrainConfig.env_overrides in any form it takes (a tuple or list of ``"dotted.field=value"`` items, as JSON
+    and a sweep's --set give them, or one such string for a single item) as the tuple the config keeps;
+    :func:`parse_overrides` reads the items. Anything else (a dict, :func:`override`'s form; a number from
+    ``--set env_overrides=5``) is a one-line ValueError, the error every CLI reports as one line."""
+    if isinstance(overrides, str):
+        return (overrides,)
+    if not isinstance(overrides, (tuple, list)):
+        raise ValueError(f"env overrides must be 'dotted.field=value' strings (a tuple, a list or one string), "
+                        f"got {overrides!r}")
+    return tuple(str(x) for x in overrides)
+
+
 def parse_overrides(items) -> dict[str, Any]:
     """``("object.resolution=120", ...)`` (TrainConfig.env_overrides, ``make train SET=...``) as the dict
     :func:`override` takes: each value read as TOML (numbers, booleans, quoted strings, arrays), a bare word as

@@ -248,17 +248,18 @@ def apply_budget(config: TrainConfig) -> TrainConfig:
 def check_env_overrides(env: str, overrides) -> tuple[str, ...]:
     """``overrides`` as the tuple TrainConfig keeps (a list, as JSON and a sweep's --set give it, or one string
     for a single item), checked against the env's spec without building the env: one-line ValueError for a
-    malformed item, an unknown field or value, or a test env (it has no spec)."""
-    items = (overrides,) if isinstance(overrides, str) else tuple(overrides)
+    malformed item or form, an unknown field or value, or a test env (it has no spec)."""
+    from ..tasks.spec import override, override_items, parse_overrides
+
+    items = override_items(overrides)  # the forms are the task layer's: dmfd_jax.gym takes the same ones
     if not items:
         return ()
     if env in PROBE_ENVS:
         raise ValueError(f"env overrides apply to the task specs (envs/*.toml); {env!r} is a test env")
     from ..tasks import get_spec
-    from ..tasks.spec import override, parse_overrides
 
     override(get_spec(env), parse_overrides(items))
-    return tuple(str(x) for x in items)
+    return items
 
 
 def resolve_config(config: TrainConfig) -> TrainConfig:
