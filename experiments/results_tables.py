@@ -55,7 +55,9 @@ def learning_gpu() -> str:
         seeds = ", ".join(f"{x:.3f}" for x in r["per_seed_final_p_hat"])
         done = f"{r['env_steps']:,}" + ("" if r.get("complete", True) else f" (of {r['target_env_steps']:,})")
         env = r["env"] + (f" ({', '.join(r['env_overrides'])})" if r.get("env_overrides") else "")
-        rows.append(f"| {env} | {r['obs_mode']} | {r['algo']} | {r['budget']} | {r['seeds']} × "
+        obs = r["obs_mode"] + (f", {r['encoder']} encoder" if r["obs_mode"] == "image" else "") \
+            + (f", {r['compute_dtype']}" if r.get("compute_dtype", "float32") != "float32" else "")
+        rows.append(f"| {env} | {obs} | {r['algo']} | {r['budget']} | {r['seeds']} × "
                     f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** "
                     f"| {_paper_entry(r['env'], r['obs_mode'], r['algo'])} "
                     f"| {r.get('random_p_hat', float('nan')):.3f} | {r.get('expert_p_hat', float('nan')):.3f} "
@@ -84,7 +86,8 @@ def bench_train() -> str:
             flops = counts.get(mod.count_key(r["args"]))
             count, rate = ("—", "—") if flops is None else (f"{flops / 1e9:,.1f}",
                                                             f"{flops / r['update_s_median'] / 1e12:.1f}")
-            rows.append(f"| {r['device']} | {r['env']} {r['obs']} | {r['seeds']} | {r['args']['compute_dtype']} "
+            enc = f", {r['args']['encoder']} encoder" if r["obs"] == "image" else ""
+            rows.append(f"| {r['device']} | {r['env']} {r['obs']}{enc} | {r['seeds']} | {r['args']['compute_dtype']} "
                         f"| {r['update_s_median'] * 1e3:.2f} | {count} | {rate} | {r['update_flops'] / 1e9:,.1f} "
                         f"| {r['env_steps_per_s'] / r['seeds']:,.0f} | {r.get('commit', '—')} |")
     return "\n".join(rows)

@@ -125,3 +125,25 @@ def test_collect_learn_command_names_the_scripts_changed_variables_and_overrides
            "chunk_env_steps": 20000, "env_overrides": ["object.resolution=120"]}
     assert mod.script_vars(cfg) == 'DEMOS=8000 NOISE=0 CHUNK=20000 SET="object.resolution=120"'
     assert mod.script_vars({"num_seeds": 3, "env_overrides": []}) == ""  # the script's defaults: nothing to add
+
+
+def test_collect_learn_keeps_runs_that_differ_by_encoder_or_dtype_as_two_records(tmp_path, monkeypatch):
+    # --agent.encoder code on the same task and length is another result, not a re-measurement of the paper's
+    mod = load_script("device/collect_learn")
+    monkeypatch.setattr(mod, "RESULTS", tmp_path / "learning_gpu.json")
+    evals = [_ev(10, 0.0, 0.2)]
+    recs = []
+    for i, agent in enumerate(({"encoder": "paper", "compute_dtype": "float32"},
+                               {"encoder": "code", "compute_dtype": "float32"},
+                               {"encoder": "code", "compute_dtype": "bfloat16"})):
+        _gpu_run(tmp_path / str(i), evals)
+        cfg_path = tmp_path / str(i) / "r" / "config.json"
+        cfg_path.write_text(json.dumps({**json.loads(cfg_path.read_text()), "agent": agent}))
+        recs.append(mod.collect(tmp_path / str(i), "r"))
+        mod.merge(recs[-1])
+    assert [(r["encoder"], r["compute_dtype"]) for r in recs] == [("paper", "float32"), ("code", "float32"),
+                                                                  ("code", "bfloat16")]
+    assert len(json.loads((tmp_path / "learning_gpu.json").read_text())) == 3
+    mod.merge({**recs[1], "mean": 0.9})  # the same run measured again replaces its record only
+    rows = json.loads((tmp_path / "learning_gpu.json").read_text())
+    assert len(rows) == 3 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.9]

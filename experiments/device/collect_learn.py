@@ -110,6 +110,9 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
                                            f"bash experiments/device/gpu_learn.sh {extra}".strip()) if x),
            "complete": complete, "target_env_steps": cfg.get("total_env_steps"),
            "env_overrides": list(cfg.get("env_overrides", [])),
+           # the network choices a run may change from the budget's (--agent.encoder code: the public code's
+           # encoder; --agent.compute-dtype bfloat16): records of two such runs are two rows, not one replaced
+           "encoder": cfg.get("agent", {}).get("encoder"), "compute_dtype": cfg.get("agent", {}).get("compute_dtype"),
            "curve": [_point(c) for c in curve]}
     if "eval_phat" in ev:  # [seeds][episodes]: what make_table.py pools into Table I's statistics
         rec["per_episode_p_hat"] = ev["eval_phat"]
@@ -129,9 +132,13 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
     return rec
 
 
+# a run on an overridden task (another grid) or with another encoder / dtype is its own record, not a
+# replacement of the default one's
+KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "env_steps", "device")
+
+
 def merge(rec: dict) -> None:
-    # a run on an overridden task (another grid) is its own record, not a replacement of the default task's
-    merge_record(RESULTS, rec, ("env", "env_overrides", "obs_mode", "algo", "env_steps", "device"), sort=True)
+    merge_record(RESULTS, rec, KEY, sort=True)
 
 
 def add_baselines(rec: dict) -> dict:
