@@ -272,13 +272,27 @@ def to_csv(rows: list[Row]) -> str:
 RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its output folder
 
 
+def _run_variant(r: dict) -> tuple[str, ...]:
+    """What sets a learning results record's run apart from the spec's task and the budget's network: its env
+    overrides, then the agent choices a GPU run may change (collect_learn.py records them), e.g.
+    ``("agent.encoder=code",)``. A run with the public code's encoder is another setting of Table I, not a
+    longer run of the paper's."""
+    agent = []
+    if r.get("obs_mode") == "image" and r.get("encoder", "paper") != "paper":
+        agent.append(f"agent.encoder={r['encoder']}")
+    if r.get("compute_dtype", "float32") != "float32":
+        agent.append(f"agent.compute_dtype={r['compute_dtype']}")
+    return record_overrides(r) + tuple(agent)
+
+
 def _one_run_per_setting(data: list[dict], source: str) -> list[dict]:
     """A learning results file keeps several runs of one setting (other lengths, other cards): Table I takes
-    the longest of each (env, obs_mode, env_overrides, algo), the last listed among equals, and says which it left
-    out, rather than pooling different runs' seeds as one (a run on an overridden task is another setting, not a
-    shorter run of the spec's). Evaluation records (a sweep's) pass through."""
+    the longest of each (env, obs_mode, variant, algo), the last listed among equals, and says which it left
+    out, rather than pooling different runs' seeds as one (a run on an overridden task or with another encoder is
+    another setting, not a shorter run of the spec's: :func:`_run_variant`). Evaluation records (a sweep's) pass
+    through."""
     def setting(r):
-        return r.get("env"), r.get("obs_mode", "state"), record_overrides(r), r.get("algo")
+        return r.get("env"), r.get("obs_mode", "state"), _run_variant(r), r.get("algo")
 
     runs = [r for r in data if "per_seed_final_p_hat" in r]
     keep: dict[tuple, dict] = {}
@@ -303,7 +317,8 @@ def _as_evaluation_records(r: dict, source: str) -> list[dict]:
               f"{r.get('env_steps')} env steps) has per-seed means only, no per-episode p_hat: left out",
               file=sys.stderr)
         return []
-    return [{"env": r["env"], "obs_mode": r.get("obs_mode", "state"), "env_overrides": list(record_overrides(r)),
+    # the variant rides in env_overrides, the field the label is made from: "[agent.encoder=code]" beside the setting
+    return [{"env": r["env"], "obs_mode": r.get("obs_mode", "state"), "env_overrides": list(_run_variant(r)),
              "method": r["algo"], "algo": r["algo"], "seed": i, "env_steps": r["env_steps"], "phat": phat}
             for i, phat in enumerate(r["per_episode_p_hat"])]
 
