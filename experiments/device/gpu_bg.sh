@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # gpu_learn.sh detached from the device call, so a run longer than one 10-minute command goes on between calls
-# without being killed and resumed (each resume reloads the image replay buffer and recompiles: about two
-# minutes of every call). The first call starts it; every call (the first included) then waits until it ends
+# without being killed and resumed (each resume reloads the image replay buffer and recompiles, time in
+# which the run does not train). The first call starts it; every call (the first included) then waits until it ends
 # or WAIT seconds pass, and copies what it has written to $OUT. Same variables as gpu_learn.sh, e.g.
 #   COMMIT=<sha> NAME=diag_image_60k WAIT=560 bash experiments/device/gpu_bg.sh --buffer-capacity 250000
 # If the detached process did not outlive the last call (nothing running, no wall.txt), it is started again
