@@ -20,8 +20,7 @@ Runs the diagonal experts (one deterministic episode each) at several grid resol
 
 Plan variations (``--plan field=value``, fields of tasks.cloth_fold_diag.DiagonalPlan) test the expert's
 knobs (drop_gap, speed, hover, inset, col_inset, crease); ``--configs 40 80:20 120`` picks resolutions and
-Jacobi passes (RES[:ITERATIONS], 0 or absent: the task's default, sim.defaults.pbd_iterations; the
-records keep the passes each run used).
+Jacobi passes (RES[:ITERATIONS], 0 or absent: the task's default, 10 below 120 and 30 at 120).
 
     python experiments/expert_gap_report.py --configs 40 60 80 --out /tmp/gap/trend.json
     python experiments/expert_gap_report.py --tasks cloth_fold_diag --configs 80 --plan drop_gap=3 --out /tmp/gap/x.json

@@ -156,14 +156,3 @@ def test_stencil_rest_lengths():
     rope, _ = scenes.rope()
     assert float(rope.rest[0, 0]) == pytest.approx(0.5 / 40 * 1.075, rel=1e-6)
     assert float(rope.rest[0, 8]) == pytest.approx(0.5 / 40 * 2 * 1.075, rel=1e-6)
-
-
-def test_pbd_passes_scale_with_the_grid_between_the_default_and_the_reference():
-    # the default grid's 10, the reference's 30 (CLOTH_CONFIG), and in proportion between them: a fixed 10 at
-    # 60 or 80 per side made a softer cloth the finer the grid; coarser grids keep the default's 10
-    from dmfd_jax.sim.defaults import DEFAULT_CLOTH_ITERATIONS, REFERENCE_CLOTH_RESOLUTION, cloth_config
-    from dmfd_jax.sim.state import CLOTH_CONFIG
-
-    passes = {n: cloth_config(n).iterations for n in (12, 32, 40, 60, 80, REFERENCE_CLOTH_RESOLUTION)}
-    assert passes == {12: DEFAULT_CLOTH_ITERATIONS, 32: 10, 40: 10, 60: 15, 80: 20, 120: CLOTH_CONFIG.iterations}
-    assert CLOTH_CONFIG.iterations == 30 and cloth_config(80, iterations=7).iterations == 7  # an explicit count wins

@@ -20,8 +20,8 @@ from .state import CLOTH_CONFIG, SimConfig
 
 REFERENCE_CLOTH_RESOLUTION = 120
 DEFAULT_CLOTH_RESOLUTION = 40
-# Jacobi passes per substep at the default grid. The reference runs 30 at 120 x 120; a pass carries a
-# correction one cell, so a coarser grid needs fewer passes to reach the same shape (pbd_iterations).
+# Jacobi passes per substep. The reference runs 30 at 120 x 120; information crosses a
+# coarser grid in fewer passes, so fewer passes reach the same shape there.
 DEFAULT_CLOTH_ITERATIONS = 10
 # XPBD ("small steps"): many substeps of few Jacobi passes, the same at every resolution, since
 # its material does not depend on the grid. More substeps rather than more passes: a substep
@@ -42,15 +42,6 @@ def xpbd_substeps(resolution: int) -> int:
     return max(XPBD_SUBSTEPS, -(-XPBD_SUBSTEPS * int(resolution) // DEFAULT_CLOTH_RESOLUTION))
 
 
-def pbd_iterations(resolution: int) -> int:
-    """PBD's Jacobi passes for ``resolution`` particles per side: DEFAULT_CLOTH_ITERATIONS at the default grid,
-    in proportion to the particles per side above it (the reference's 30 at 120), so the passes cross the
-    cloth as often at every grid; never fewer than the default's. Between the two grids a fixed 10 passes
-    left the cloth softer the finer the grid, and the diagonal experts' folds worse for it
-    (experiments/results/expert_gap_cpu.json, its 80 x 80 rows at 10 and 20 passes)."""
-    return max(DEFAULT_CLOTH_ITERATIONS, round(DEFAULT_CLOTH_ITERATIONS * int(resolution) / DEFAULT_CLOTH_RESOLUTION))
-
-
 def cloth_config(resolution: int, iterations: int | None = None, solver: str = "pbd", sweep: str = "gauss_seidel",
                  **overrides) -> SimConfig:
     """Solver settings for a cloth of ``resolution`` particles per side. ``solver`` "xpbd": XPBD's
@@ -63,5 +54,5 @@ def cloth_config(resolution: int, iterations: int | None = None, solver: str = "
         return dataclasses.replace(CLOTH_CONFIG, solver="xpbd", xpbd_sweep=sweep, substeps=XPBD_SUBSTEPS,
                                    iterations=iterations or XPBD_ITERATIONS, **overrides)
     if iterations is None:
-        iterations = pbd_iterations(resolution)
+        iterations = CLOTH_CONFIG.iterations if resolution >= REFERENCE_CLOTH_RESOLUTION else DEFAULT_CLOTH_ITERATIONS
     return dataclasses.replace(CLOTH_CONFIG, iterations=iterations, **overrides)
