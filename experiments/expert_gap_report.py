@@ -39,12 +39,12 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dmfd_jax import env as envs
 from dmfd_jax import provenance
 from dmfd_jax.tasks import cloth_fold_diag as cfd
+from dmfd_jax.tasks.spec import parse_overrides
 
 S_PROFILE = np.linspace(0.0, 1.0, 11)
 
@@ -95,38 +95,17 @@ def ideal_fold(q0: np.ndarray, n: int, gap: float) -> np.ndarray:
 # one run
 # ---------------------------------------------------------------------------------------------
 
-def rollout_fn(e, expert, patch_radius: float = 0.0):
-    """jit(key, params) -> per-step records of one expert episode. ``patch_radius`` > 0 (m) emulates a patch
-    grasp without touching the simulator: while the picker holds its particle, every free particle within
-    that rest (xz) distance of it is made kinematic (inverse mass 0) and translated with the picker after
-    each step (one step late: the simulator's own held particle moves every substep)."""
+def rollout_fn(e, expert):
+    """jit(key, params) -> per-step records of one expert episode."""
     @jax.jit
     def run(key, params):
         state, ts = e.reset(key, params)
         es = expert.init(state, params)
-        base_w = state.sim.inv_mass
 
         def body(carry, k):
             state, ts, es = carry
             es, action = expert.act(k, es, state, params)
-            if patch_radius > 0:
-                h = state.sim.held[:, 0]
-                q0 = state.q0
-                qh = jnp.take_along_axis(q0, jnp.maximum(h, 0)[:, None, None], axis=1)
-                near = jnp.linalg.norm((q0 - qh)[..., [0, 2]], axis=-1) <= patch_radius
-                mask = near & (h >= 0)[:, None] & (action[:, 3] > 0)[:, None] & (base_w > 0)
-                old = state.sim.picker_q[:, 0]
-                state = state.replace(sim=state.sim.replace(inv_mass=jnp.where(mask, 0.0, base_w)))
             state, ts = e.step(k, state, action, params)
-            if patch_radius > 0:
-                delta = (state.sim.picker_q[:, 0] - old)[:, None]
-                own = jnp.arange(mask.shape[1])[None] == state.sim.held[:, :1]
-                still = mask & (state.sim.held[:, :1] >= 0) & ~own
-                qn = jnp.where(still[..., None], state.sim.particle_q + delta, state.sim.particle_q)
-                qn = qn.at[..., 1].max(q0[..., 1])
-                state = state.replace(sim=state.sim.replace(particle_q=qn,
-                                                            inv_mass=jnp.where(state.sim.held[:, :1] >= 0,
-                                                                               state.sim.inv_mass, base_w)))
             rec = {"q": state.sim.particle_q[0], "picker": state.sim.picker_q[0], "held": state.sim.held[0],
                    "phase": es.phase[0], "p_hat": ts.info["normalized_performance"][0],
                    "pick": action[0, 3] > 0}
@@ -138,8 +117,7 @@ def rollout_fn(e, expert, patch_radius: float = 0.0):
     return run
 
 
-def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, save_dir: str | None,
-            patch_radius: float = 0.0) -> dict:
+def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, save_dir: str | None) -> dict:
     t0 = time.perf_counter()
     ov = {"object.resolution": res, **({"object.iterations": iters} if iters else {})}
     e, params = envs.make(task, num_envs=1, overrides=ov)
@@ -148,7 +126,7 @@ def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, sa
     base = cfd.PINNED_PLAN if tk.spec.object.pinned else cfd.UNPINNED_PLAN
     plan = dataclasses.replace(base, **plan_items)
     expert = tk.expert(e, plan)
-    rec, q0, model, inv_mass = jax.device_get(rollout_fn(e, expert, patch_radius)(jax.random.key(0), params))
+    rec, q0, model, inv_mass = jax.device_get(rollout_fn(e, expert)(jax.random.key(0), params))
     q = np.asarray(rec["q"])            # [T, N, 3] after each step
     held = np.asarray(rec["held"])[:, 0]
     picker = np.asarray(rec["picker"])[:, 0]
@@ -164,7 +142,7 @@ def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, sa
                                                        ("inset", "col_inset", "drop_gap", "speed", "hover", "press",
                                                         "crease", "hold_steps", "rise")}
                     | {"approach": list(plan.approach)},
-           "patch_radius_m": patch_radius, "spacing_m": spacing, "self_radius_m": self_radius, "pick_reach_m": reach,
+           "spacing_m": spacing, "self_radius_m": self_radius, "pick_reach_m": reach,
            "p_hat_env": float(rec["p_hat"][-1]),
            "p_hat_trace_every5": [round(float(v), 3) for v in np.asarray(rec["p_hat"])[4::5]]}
 
@@ -200,8 +178,7 @@ def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, sa
             "held_particle_uv": [round(c / (n - 1), 4), round((n - 1 - r) / (n - 1), 4)],
             "held_from_corner_m": float(np.linalg.norm(q0[h] - q0[corner])),
             "held_is_aimed": h == g_aim,
-            "held_particles": int(np.sum((np.linalg.norm((q0 - q0[h])[:, [0, 2]], axis=-1) <= patch_radius)
-                                         & (inv_mass > 0))) if patch_radius else 1,
+            "held_particles": 1,  # the simulator's rule: one particle per picker
             "particles_within_reach_at_grasp": within, "particles_under_sphere_footprint": foot,
             "picker_minus_held_at_grasp_m": [round(float(v), 4) for v in (picker[t_grasp] - q[t_grasp][h])],
             "at_release": {
@@ -267,7 +244,6 @@ def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, sa
     if save_dir:
         Path(save_dir).mkdir(parents=True, exist_ok=True)
         tag = "_".join(f"{k}{v}" for k, v in sorted(plan_items.items()))
-        tag += f"patch{patch_radius}" if patch_radius else ""
         path = Path(save_dir) / f"{task}_{n}_it{out['iterations']}{'_' + tag if tag else ''}.npz"
         np.savez_compressed(path, q0=q0, qf=qf, q=q[::5], held=held, picker=picker, phase=phase)
         out["saved"] = str(path)
@@ -276,16 +252,18 @@ def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, sa
 
 
 def parse_plan(items) -> dict:
-    out = {}
-    for it in items or []:
-        k, v = it.split("=", 1)
-        if k not in {f.name for f in dataclasses.fields(cfd.DiagonalPlan)}:
+    """``["inset=3", "approach=0,0.05,0"]`` as DiagonalPlan fields: values read as TOML by the task layer's
+    field=value parser (tasks.spec.parse_overrides), a comma list (or TOML array) as a tuple of floats."""
+    try:
+        out = parse_overrides(items or [])
+    except ValueError as err:
+        raise SystemExit(f"--plan: {err}") from None
+    fields = {f.name for f in dataclasses.fields(cfd.DiagonalPlan)}
+    for k, v in out.items():
+        if k not in fields:
             raise SystemExit(f"unknown plan field {k!r}")
-        ints = ("inset", "col_inset", "hold_steps", "min_steps", "grasp_steps")
-        if "," in v:
-            out[k] = tuple(float(x) for x in v.split(","))
-        else:
-            out[k] = int(v) if k in ints and v.lstrip("-").isdigit() else float(v)
+        if isinstance(v, list) or (isinstance(v, str) and "," in v):
+            out[k] = tuple(float(x) for x in (v if isinstance(v, list) else v.split(",")))
     return out
 
 
@@ -294,23 +272,21 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=["cloth_fold_diag_pinned", "cloth_fold_diag"])
     ap.add_argument("--configs", nargs="+", default=["40", "60", "80"], help="RES[:ITERATIONS]")
     ap.add_argument("--plan", nargs="*", default=[], help="DiagonalPlan field=value overrides")
-    ap.add_argument("--patch-radius", type=float, default=0.0,
-                    help="emulate a patch grasp: hold every particle within this rest distance (m) of the grasped one")
     ap.add_argument("--resample", type=int, default=40, help="edge points of the resampled metric")
     ap.add_argument("--save-final", default=None, help="directory for npz of q0 / final / trajectory")
     ap.add_argument("--out", default="experiments/results/expert_gap_cpu.json")
     argv = sys.argv[1:] if argv is None else argv
     args = ap.parse_args(argv)
     plan_items = parse_plan(args.plan)
-    command = "python experiments/expert_gap_report.py " + " ".join(argv)
-    stamp = {"device": jax.default_backend(), "commit": provenance.commit(), "command": command}
+    stamp = {"device": jax.default_backend(), "commit": provenance.commit(),
+             "command": provenance.command(["experiments/expert_gap_report.py", *argv])}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     records = []
     for task in args.tasks:
         for c in args.configs:
             res, _, it = c.partition(":")
-            rec = measure(task, int(res), int(it or 0), plan_items, args.resample, args.save_final, args.patch_radius)
+            rec = measure(task, int(res), int(it or 0), plan_items, args.resample, args.save_final)
             rec.update(stamp)
             records.append(rec)
             print(json.dumps(rec), flush=True)

@@ -97,6 +97,7 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
     manifest = files_at / f"{name}.demos.json"
     demo = json.loads(manifest.read_text()) if manifest.exists() else {}
     ev = final["final_eval"]
+    agent = cfg.get("agent", {})  # config.json's resolved agent (a hand-made test folder may have none)
     limit = f"LIMIT={fields['limit']} " if "limit" in fields else ""
     rec = {"env": final["env"], "obs_mode": final["obs_mode"], "algo": final["algo"], "budget": cfg.get("budget"),
            "seeds": final["num_seeds"], "episodes_per_seed": ev["eval_n"] // final["num_seeds"],
@@ -112,7 +113,7 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
            "env_overrides": list(cfg.get("env_overrides", [])),
            # the network choices a run may change from the budget's (--agent.encoder code: the public code's
            # encoder; --agent.compute-dtype bfloat16): records of two such runs are two rows, not one replaced
-           "encoder": cfg.get("agent", {}).get("encoder"), "compute_dtype": cfg.get("agent", {}).get("compute_dtype"),
+           "encoder": agent.get("encoder"), "compute_dtype": agent.get("compute_dtype"),
            "curve": [_point(c) for c in curve]}
     if "eval_phat" in ev:  # [seeds][episodes]: what make_table.py pools into Table I's statistics
         rec["per_episode_p_hat"] = ev["eval_phat"]
