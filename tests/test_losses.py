@@ -146,6 +146,20 @@ def test_bf16_compute_keeps_f32_params_and_outputs():
     assert critic.apply(p, obs, jnp.zeros((3, 2))).dtype == jnp.float32
 
 
+def test_bf16_critic_resolves_q_at_the_return_scale():
+    # DMfD's Q reaches thousands; a bfloat16 output layer rounds -2400 to steps of 16, which swamps the
+    # advantages (beta = 2) that weight the actor loss. The float32 output layer keeps them.
+    obs = _obs()
+    act = jax.random.uniform(jax.random.PRNGKey(1), (3, 2), minval=-1, maxval=1)
+    f32, bf16 = TwinCritic(hidden_dim=32), TwinCritic(hidden_dim=32, dtype=jnp.bfloat16)
+    p = jax.tree.map(lambda x: x, f32.init(jax.random.PRNGKey(0), obs, act))  # a mutable copy
+    head = p["params"]["VmapCritic_0"]["Dense_0"]  # the output layer [H -> 1] of both critics
+    head["bias"] = head["bias"] - 2400.0
+    q32, q16 = f32.apply(p, obs, act), bf16.apply(p, obs, act)
+    assert float(jnp.min(q32)) < -2390.0
+    np.testing.assert_allclose(q16, q32, atol=0.5)
+
+
 # ------------------------------------------------------------------------------------------------
 def _batch(b=16, d=5, a=2, truncated=False, seed=0):
     k = jax.random.split(jax.random.PRNGKey(seed), 4)

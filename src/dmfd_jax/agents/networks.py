@@ -21,8 +21,8 @@ Actor head: mean = tanh(Dense(A)); state-independent log sigma = lo + (hi - lo) 
 (lo, hi) = (-6, 0), theta initialised 0 (sigma_0 = e^-3); a = mean + sigma eps, no tanh on the
 sample; the deterministic (evaluation) action is the mean.
 
-``dtype`` is the matmul/conv compute dtype (``bfloat16`` for mixed precision on a GPU); parameters
-stay float32 and outputs are returned in float32.
+``dtype`` is the matmul/conv compute dtype (``bfloat16`` for mixed precision on a GPU) of the encoders
+and the hidden layers; parameters and the output layers stay float32.
 """
 
 from __future__ import annotations
@@ -126,7 +126,8 @@ class Actor(nn.Module):
         else:
             x = (StateNorm()(obs.state) if self.obs_norm else obs.state).astype(self.dtype)
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(x)
-        mean = jnp.tanh(nn.Dense(self.action_dim, dtype=self.dtype)(x).astype(jnp.float32))
+        # the output layer computes in float32 whatever ``dtype`` (see the critic's)
+        mean = jnp.tanh(nn.Dense(self.action_dim, dtype=jnp.float32)(x.astype(jnp.float32)))
         theta = self.param("log_std_theta", nn.initializers.zeros, (self.action_dim,), jnp.float32)
         log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * nn.sigmoid(theta)
         return mean, log_std
@@ -158,7 +159,9 @@ class Critic(nn.Module):
             feat = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype)(obs.image)
             parts = [feat.astype(self.dtype)] + parts
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(jnp.concatenate(parts, axis=-1))
-        return nn.Dense(1, dtype=self.dtype)(x)[..., 0].astype(jnp.float32)
+        # float32 output layer: Q runs to thousands (x50 rewards) and bfloat16's 8-bit mantissa would round
+        # it to steps of 8-16 there, coarser than the advantages that AWAC's weights exp(A / 2) resolve
+        return nn.Dense(1, dtype=jnp.float32)(x.astype(jnp.float32))[..., 0]
 
 
 class TwinCritic(nn.Module):
