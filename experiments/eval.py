@@ -32,7 +32,8 @@ class EvalArgs:
     horizon: int | None = None
     """Override the episode horizon (None: the training run's)."""
     gif: bool = True
-    """Write final_policy.gif of one episode when the env can render."""
+    """Write a GIF of one episode per trained seed (final_policy.gif, final_policy_seed1.gif, ...) when the env
+    can render."""
     out: str | None = None
     """Output JSON (None: <run_dir>/final_eval_protocol.json)."""
 
@@ -87,11 +88,9 @@ def main(args: EvalArgs) -> dict:
         result["learning_curve"] = curve
         print(f"learning curve: {curve}")
     if args.gif:
-        from dmfd_jax.rollout import try_write_episode_gif
+        from dmfd_jax.rollout import write_seed_gifs
 
-        seed0 = jax.tree.map(lambda x: x[0], actor_params)
-        result["gif"] = try_write_episode_gif(env, params, lambda obs: agent.act(seed0, obs),
-                                              os.path.join(args.run_dir, "final_policy.gif"))
+        result["gifs"] = write_seed_gifs(env, params, agent.act, actor_params, args.run_dir)
     out = args.out or os.path.join(args.run_dir, "final_eval_protocol.json")
     with open(out, "w") as f:
         json.dump(result, f, indent=2)

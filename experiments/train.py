@@ -16,9 +16,6 @@ import json
 import os
 import sys
 
-import jax
-import numpy as np
-
 from dmfd_jax.agents.dmfd import make_agent
 from dmfd_jax.training.config import TrainConfig, config_to_dict, resolve_config
 from dmfd_jax.training.inputs import get_demos, make_env
@@ -65,13 +62,11 @@ def main(config: TrainConfig) -> dict:
             print(f"error: {err}", file=sys.stderr)
             raise SystemExit(2) from None
     ckpt.close()
-    if config.gif:  # seed 0's final policy, from the task camera at a watchable size
-        from dmfd_jax.rollout import try_write_episode_gif
+    if config.gif:  # each seed's final policy, from the task camera at a watchable size
+        from dmfd_jax.rollout import write_seed_gifs
 
         agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
-        seed0 = jax.tree.map(lambda x: np.asarray(x)[0], result.runner.agent.actor_params)
-        try_write_episode_gif(eval_env, params, lambda obs: agent.act(seed0, obs),
-                              os.path.join(config.run_dir, "final_policy.gif"))
+        write_seed_gifs(eval_env, params, agent.act, result.runner.agent.actor_params, config.run_dir)
     final = result.history[-1] if result.history else {}
     summary = {"env": config.env, "algo": config.algo, "obs_mode": config.obs_mode,
                "env_steps": result.chunks_done * config.chunk_env_steps, "num_seeds": config.num_seeds,

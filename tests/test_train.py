@@ -220,21 +220,21 @@ def test_cli_train_then_eval(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     args = [sys.executable, os.path.join(ROOT, "experiments", "train.py"), "--env", "probe", "--num-envs", "4",
             "--total-env-steps", "80", "--chunk-env-steps", "40", "--eval-every", "40", "--eval-episodes", "4",
-            "--demo-episodes", "8", "--buffer-capacity", "1000", "--agent.hidden-dim", "16",
+            "--num-seeds", "2", "--demo-episodes", "8", "--buffer-capacity", "1000", "--agent.hidden-dim", "16",
             "--agent.batch-size", "8", "--run-dir", run_dir, "--no-progress"]
     out = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "final p_hat(H)" in out.stdout
     for f in ("train.jsonl", "train.csv", "eval.jsonl", "eval.csv", "config.json", "final_eval.json",
-              "learning_curve.png"):
+              "learning_curve.png", "final_policy.gif", "final_policy_seed1.gif"):  # a video per seed
         assert os.path.exists(os.path.join(run_dir, f)), f
     ev = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval.py"), "--run-dir", run_dir,
                          "--episodes", "4", "--eval-seeds", "100", "201"], capture_output=True, text=True, env=env,
                         timeout=300)
     assert ev.returncode == 0, ev.stderr[-2000:]
     res = json.load(open(os.path.join(run_dir, "final_eval_protocol.json")))
-    assert res["pooled"]["n"] == 8 and set(res["pooled"]) >= {"mean", "std", "median", "q25", "q75"}
-    assert "gif" in res
+    assert res["pooled"]["n"] == 16 and set(res["pooled"]) >= {"mean", "std", "median", "q25", "q75"}
+    assert [os.path.basename(g) for g in res["gifs"]] == ["final_policy.gif", "final_policy_seed1.gif"]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "$ENV" --o
   --algo dmfd --budget paper --num-seeds "$SEEDS" --total-env-steps "$TOTAL" --chunk-env-steps "$CHUNK" \
   --eval-every "$CHUNK" --checkpoint-every "$CHUNK" --demos-path "$DEMO_SET" --demo-episodes "$DEMOS" \
   --demo-noise "$NOISE" --run-dir "$RUN" "${SET_ARGS[@]}" \
-  --no-progress --no-gif "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
+  --no-progress "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
 echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit $LIMIT args $*" | tee "$OUT/$NAME.wall.txt"
 mkdir -p "$OUT/$NAME"
 find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;

@@ -6,6 +6,7 @@ simulator tasks are ray-cast from their camera at ``size`` (larger than the 32 p
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -25,26 +26,33 @@ def frame_fn(env, params, size: int):
     return lambda state: env.render(state, params, size)[0]
 
 
-def policy_frames(env, params, act, key, size: int = 128) -> np.ndarray:
-    """Frames of one episode (the first frame is the reset) under ``act(obs) -> action [E, A]``.
-    The env is rebuilt with one env (only env 0 is filmed: rendering the others would be wasted)."""
+def episode_frames_fn(env, params, act, size: int = 128):
+    """Jitted ``(key, actor) -> frames`` (uint8 [T + 1, H, W, 3], the first frame the reset) of one episode under
+    ``act(actor, obs) -> action [E, A]``. The actor is an argument, not a constant of the program, so one compile
+    films every seed of a run. The env is rebuilt with one env (only env 0 is filmed: rendering the others would
+    be wasted)."""
     if dataclasses.is_dataclass(env) and getattr(env, "num_envs", 1) != 1:
         env = dataclasses.replace(env, num_envs=1)
     frame = frame_fn(env, params, size)
 
     @jax.jit
-    def run(key):
+    def run(key, actor):
         state, ts = env.reset(key, params)
 
         def body(carry, k):
             state, ts = carry
-            state, ts = env.step(k, state, jnp.clip(act(ts.obs), -1.0, 1.0), params)
+            state, ts = env.step(k, state, jnp.clip(act(actor, ts.obs), -1.0, 1.0), params)
             return (state, ts), frame(state)
 
         _, frames = jax.lax.scan(body, (state, ts), jax.random.split(key, env.horizon))
         return jnp.concatenate([frame(state)[None], frames], axis=0)
 
-    return np.asarray(run(key))
+    return run
+
+
+def policy_frames(env, params, act, key, size: int = 128) -> np.ndarray:
+    """Frames of one episode under ``act(obs) -> action [E, A]`` (:func:`episode_frames_fn`)."""
+    return np.asarray(episode_frames_fn(env, params, lambda _, obs: act(obs), size)(key, None))
 
 
 VIDEO_SIZE = 256
@@ -59,15 +67,36 @@ def write_episode_gif(env, params, act, path: str, key=None, size: int = VIDEO_S
     return write_gif(frames, path, fps=fps)
 
 
-def try_write_episode_gif(env, params, act, path: str, size: int = VIDEO_SIZE) -> str | None:
-    """:func:`write_episode_gif`, or None with the reason printed when it cannot be written (a video is a
-    by-product of a run: a missing renderer or writer must not lose the run's results)."""
+def seed_gif_name(seed_index: int) -> str:
+    """``final_policy.gif`` for seed 0 (the name a one-seed run has always written), ``final_policy_seed{k}.gif``
+    for the others."""
+    return "final_policy.gif" if seed_index == 0 else f"final_policy_seed{seed_index}.gif"
+
+
+def write_seed_gifs(env, params, act, actors, run_dir: str, size: int = VIDEO_SIZE, fps: float = 12.5) -> list:
+    """One GIF per trained seed (``actors``: actor parameters with a leading seed axis; ``act(actor, obs)``), each
+    one deterministic episode from the same start (reset key 0), in ``run_dir`` under :func:`seed_gif_name`: where
+    the seeds end apart (one folds, another misses its grasp) the videos show how. The paths written, None for
+    a video that could not be (the reason printed: a video is a by-product of a run, and a missing renderer or
+    writer must not lose the run's results)."""
+    from .render.video import write_gif
+
+    n = jax.tree.leaves(actors)[0].shape[0]
     try:
-        out = write_episode_gif(env, params, act, path, size=size)
+        run = episode_frames_fn(env, params, act, size)
     except Exception as err:  # noqa: BLE001
         print(f"gif: skipped ({type(err).__name__}: {err})")
-        return None
-    print(f"gif: {out}")
+        return [None] * n
+    out = []
+    for k in range(n):
+        path = os.path.join(run_dir, seed_gif_name(k))
+        try:
+            frames = np.asarray(run(jax.random.PRNGKey(0), jax.tree.map(lambda x, k=k: x[k], actors)))
+            out.append(write_gif(frames, path, fps=fps))
+            print(f"gif: {out[-1]}")
+        except Exception as err:  # noqa: BLE001
+            print(f"gif: skipped ({type(err).__name__}: {err})")
+            out.append(None)
     return out
 
 

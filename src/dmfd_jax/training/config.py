@@ -129,7 +129,8 @@ class TrainConfig:
     tensorboard: bool = True
     """Write TensorBoard events when tensorboardX is installed."""
     gif: bool = True
-    """experiments/train.py: write final_policy.gif (seed 0's final policy, 256 px from the task camera)."""
+    """experiments/train.py: write each seed's final policy as a GIF, 256 px from the task camera
+    (final_policy.gif for seed 0, final_policy_seed{k}.gif for the others)."""
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     """Agent hyper-parameters."""
 
