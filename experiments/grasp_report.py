@@ -1,12 +1,16 @@
 """Per-episode grasp report of a trained run (a diagnosis tool for the picker tasks): the run's final
 evaluation episodes replayed with its policies (the trainer's evaluation keys, mean actions), and the task's
 expert from the same starts. For every episode and picker: the first flag-up step, the first step it holds a
-particle, which particle (grid index), the last step it holds one, the steps held, and the final p_hat.
+particle, which particle (grid index), the last step it holds one, the steps held, the final p_hat, and how far
+out of reach the picker was when it raised the flag: the reach gap, its distance to the nearest particle at the
+start of the step minus the grasp reach (m; <= 0 is within reach), at the first flag-up step and its least over
+the flag-up steps up to the first grasp (all of them when it never grasps).
 
     python experiments/grasp_report.py RUN_DIR [--out report.json]
 
 A grasp that never happens (held -1 throughout) after a flag-up step means the picker was out of reach when
-it raised the flag.
+it raised the flag; the reach gap says by how much. (The simulator tests reach in each substep from the picker's
+position before its move, so a gap within a few millimetres of 0 can go either way.)
 """
 
 from __future__ import annotations
@@ -21,18 +25,31 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _episodes(held, pick, phat) -> list[dict]:
-    """held [T, E, P], pick [T, E, P] bool, phat [T, E] -> one record per episode."""
+def reach_gap(particle_q, picker_q, pick_distance):
+    """Distance from each picker to its nearest particle minus the grasp reach (m; <= 0: a particle is in reach).
+    particle_q [E, N, 3], picker_q [E, P, 3], pick_distance [E] -> [E, P]."""
+    d = jnp.linalg.norm(particle_q[:, None, :, :] - picker_q[:, :, None, :], axis=-1)  # [E, P, N]
+    return jnp.min(d, axis=-1) - pick_distance[:, None]
+
+
+def _episodes(held, pick, phat, gap) -> list[dict]:
+    """held [T, E, P], pick [T, E, P] bool, phat [T, E], gap [T, E, P] (reach gap at each step's start) -> one
+    record per episode."""
     out = []
     for e in range(held.shape[1]):
-        h, f = held[:, e], pick[:, e]
+        h, f, g = held[:, e], pick[:, e], gap[:, e]
         first = lambda m: [int(np.argmax(m[:, i])) if m[:, i].any() else -1 for i in range(m.shape[1])]  # noqa: E731
-        grasp = first(h >= 0)
-        out.append(dict(final_p_hat=float(phat[-1, e]), first_flag_step=first(f), first_grasp_step=grasp,
-                        first_particle=[int(h[g, i]) if g >= 0 else -1 for i, g in enumerate(grasp)],
+        grasp, flag = first(h >= 0), first(f)
+        # flag-up steps up to the first grasp (all of them when it never grasps): where the reach decided
+        before = [f[:, i] & (np.arange(len(f)) <= (grasp[i] if grasp[i] >= 0 else len(f))) for i in range(f.shape[1])]
+        out.append(dict(final_p_hat=float(phat[-1, e]), first_flag_step=flag, first_grasp_step=grasp,
+                        first_particle=[int(h[s, i]) if s >= 0 else -1 for i, s in enumerate(grasp)],
                         last_held_step=[int(np.nonzero(h[:, i] >= 0)[0].max()) if (h[:, i] >= 0).any() else -1
                                         for i in range(h.shape[1])],
-                        steps_held=[int(x) for x in (h >= 0).sum(0)]))
+                        steps_held=[int(x) for x in (h >= 0).sum(0)],
+                        reach_gap_at_first_flag_m=[float(g[s, i]) if s >= 0 else None for i, s in enumerate(flag)],
+                        least_reach_gap_flag_up_m=[float(g[b, i].min()) if b.any() else None
+                                                   for i, b in enumerate(before)]))
     return out
 
 
@@ -66,9 +83,10 @@ def main(argv: list[str] | None = None) -> dict:
             state, ts, es = carry
             ka, ks = jax.random.split(k)
             es, a = act(ka, es, state, ts)
+            gap = reach_gap(state.sim.particle_q, state.sim.picker_q, state.model.pick_distance)  # before the move
             state, ts = env.step(ks, state, jnp.clip(a, -1.0, 1.0), params)
             pick = a.reshape(env.num_envs, -1, 4)[..., 3] > 0
-            return (state, ts, es), (state.sim.held, pick, ts.info["normalized_performance"])
+            return (state, ts, es), (state.sim.held, pick, ts.info["normalized_performance"], gap)
 
         return jax.lax.scan(body, carry0, jax.random.split(key, env.horizon))[1]
 

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import probe_setup
+from helpers import load_script, probe_setup
 
 from dmfd_jax.agents import AgentConfig, losses
 from dmfd_jax.agents.networks import OBS_NORM_MIN_STD, Actor, set_state_norm
@@ -73,3 +73,29 @@ def test_every_diagnostic_is_logged(tmp_path):
         assert all(k in r and np.isfinite(r[k]) for r in recs), k
     assert 0.0 < recs[-1]["adv_weight_ess"] <= 1.0
     assert os.path.exists(os.path.join(tmp_path, "diagnostics.png"))
+
+
+# ------------------------------------------------------------------------------------------------
+def test_grasp_report_reach_gap_and_episode_records():
+    """experiments/grasp_report.py: the reach gap against a hand computation, and the per-episode record of a
+    grasp after two flag-up steps out of reach and of a picker that never grasps."""
+    gr = load_script("grasp_report")
+    particles = jnp.asarray([[[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]]])           # [E=1, N=2, 3]
+    pickers = jnp.asarray([[[0.0, 0.08, 0.0], [0.3, 0.0, 0.04]]])            # [E=1, P=2, 3]
+    np.testing.assert_allclose(gr.reach_gap(particles, pickers, jnp.asarray([0.06])), [[0.02, -0.02]], atol=1e-7)
+
+    t = 6  # picker 0 raises the flag at step 1, is in reach at step 3 and holds from then; picker 1 never holds
+    held = np.full((t, 1, 2), -1)
+    held[3:, 0, 0] = 7
+    pick = np.zeros((t, 1, 2), bool)
+    pick[1:, 0, 0] = True
+    pick[2:4, 0, 1] = True
+    gap = np.zeros((t, 1, 2))
+    gap[:, 0, 0] = [0.03, 0.02, 0.01, -0.001, -0.002, -0.003]   # the later (held) steps do not count
+    gap[:, 0, 1] = [0.0, 0.0, 0.009, 0.004, -0.05, -0.05]       # flag down when it would have been in reach
+    phat = np.linspace(0, 0.5, t)[:, None]
+    (ep,) = gr._episodes(held, pick, phat, gap)
+    assert ep["first_flag_step"] == [1, 2] and ep["first_grasp_step"] == [3, -1] and ep["first_particle"] == [7, -1]
+    assert ep["steps_held"] == [3, 0] and ep["final_p_hat"] == pytest.approx(0.5)
+    assert ep["reach_gap_at_first_flag_m"] == pytest.approx([0.02, 0.009])
+    assert ep["least_reach_gap_flag_up_m"] == pytest.approx([-0.001, 0.004])

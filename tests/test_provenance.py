@@ -78,6 +78,14 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
     _gpu_run(tmp_path / "done", evals, final)
     rec = mod.collect(tmp_path / "done", "r")
     assert rec["complete"] is True and rec["mean"] == 0.6 and "superseded_evals" not in rec and "note" not in rec
+    assert "grasps" not in rec  # no grasp report
+    ep = lambda g, gap: {"first_grasp_step": [g], "least_reach_gap_flag_up_m": [gap], "steps_held": [1]}  # noqa: E731
+    summary = {"episodes": 2, "no_picker_held": 1}
+    (tmp_path / "done" / "r" / "grasp_report.json").write_text(json.dumps(
+        {"policy": [[ep(4, -0.005)], [ep(-1, 0.008)]], "policy_summary": summary, "expert": []}))
+    rec = mod.collect(tmp_path / "done", "r")
+    assert rec["grasps"] == {"first_grasp_step": [[[4]], [[-1]]], "least_reach_gap_flag_up_m": [[[-0.005]], [[0.008]]],
+                             "summary": summary}
     assert rec["demo_episodes"] is None  # no manifest and no count in config.json: unknown, not made up
     _gpu_run(tmp_path / "empty", [])
     with pytest.raises(ValueError, match="no evaluation"):

@@ -7,7 +7,8 @@ backend; learning_check.baselines), so the record stands beside them as the CPU 
 
 Reads NAME/final_eval.json, NAME/config.json and NAME/eval.jsonl (the learning curve), NAME.wall.txt
 (the last call's wall clock, commit, limit, extra arguments), gpu.txt (the card), NAME.demos.json (the
-demo set's manifest) and NAME/train.jsonl, or else NAME/train.csv (each chunk's speed). One record per
+demo set's manifest), NAME/train.jsonl, or else NAME/train.csv (each chunk's speed), and NAME/grasp_report.json
+where the run finished (each seed's grasps in its final evaluation). One record per
 (env, obs_mode, algo, env_steps, device), replaced when measured again; the curve is kept in the record.
 
 A run its LIMIT stopped has no final_eval.json: it is recorded at its last evaluation with
@@ -126,6 +127,14 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
         rec["chunk_env_steps_per_s"] = [round(c["env_steps_per_s"], 1) for c in chunks if "env_steps_per_s" in c]
         # the last chunk's learning diagnostics (issue 12's list), so the record says how the run ended
         rec["last_chunk_diagnostics"] = {k: chunks[-1][k] for k in DIAGNOSTICS if k in chunks[-1]}
+    grasps = run / "grasp_report.json"  # gpu_learn.sh's replay of the final evaluation (a finished run only)
+    if grasps.exists():
+        rep = json.loads(grasps.read_text())
+        # per seed, per episode, per picker: where a seed scores 0 these say whether it grasped and how far out of
+        # reach it raised the flag (experiments/grasp_report.py)
+        rec["grasps"] = {k: [[e.get(k) for e in seed] for seed in rep["policy"]]
+                         for k in ("first_grasp_step", "least_reach_gap_flag_up_m")}
+        rec["grasps"]["summary"] = rep["policy_summary"]
     if superseded:
         rec["superseded_evals"] = [_point(c) for c in superseded]
     if note:

@@ -48,5 +48,11 @@ timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "$ENV" --o
   --demo-noise "$NOISE" --run-dir "$RUN" "${SET_ARGS[@]}" \
   --no-progress "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
 echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit $LIMIT args $*" | tee "$OUT/$NAME.wall.txt"
+# a finished run: each seed's final evaluation replayed with its grasps (grasp_report.json in the run folder): where
+# a seed scores 0 it says whether, and by how much, its picker was out of reach when it raised the flag
+if [[ -f $RUN/final_eval.json ]]; then
+  left=$(( LIMIT - ($(date +%s) - start) ))
+  timeout $(( left > 1 ? left : 1 )) python3 experiments/grasp_report.py "$RUN" 2>&1 | tail -n 3
+fi
 mkdir -p "$OUT/$NAME"
 find "$RUN" -maxdepth 1 -type f -size -20M -exec cp {} "$OUT/$NAME/" \;
