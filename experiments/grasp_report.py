@@ -27,7 +27,9 @@ import numpy as np
 
 def reach_gap(particle_q, picker_q, pick_distance):
     """Distance from each picker to its nearest particle minus the grasp reach (m; <= 0: a particle is in reach).
-    particle_q [E, N, 3], picker_q [E, P, 3], pick_distance [E] -> [E, P]."""
+    particle_q [E, N, 3], picker_q [E, P, 3], pick_distance [E] -> [E, P]. Every particle counts, where the
+    simulator's grasp (sim.jax_ops.picker_step) skips pinned ones and the other picker's: on the diagonal tasks
+    the pins and the grasp are at opposite corners, so the two agree there."""
     d = jnp.linalg.norm(particle_q[:, None, :, :] - picker_q[:, :, None, :], axis=-1)  # [E, P, N]
     return jnp.min(d, axis=-1) - pick_distance[:, None]
 
