@@ -99,3 +99,36 @@ def test_grasp_report_reach_gap_and_episode_records():
     assert ep["steps_held"] == [3, 0] and ep["final_p_hat"] == pytest.approx(0.5)
     assert ep["reach_gap_at_first_flag_m"] == pytest.approx([0.02, 0.009])
     assert ep["least_reach_gap_flag_up_m"] == pytest.approx([-0.001, 0.004])
+
+
+def test_flag_alias_report_distances_against_a_hand_made_set():
+    """experiments/flag_alias_report.py on a 3-episode set of one picker: episode 0 and 1 are the clean expert
+    (identical actions), episode 2 noisy; distances to the nearest flag-down state before a grasp, by hand."""
+    fa = load_script("flag_alias_report")
+    j, t = 3, 6
+    act = np.zeros((j, t, 4), np.float32)
+    act[..., 3] = -1.0
+    act[:, 2:, 3] = 1.0                       # every episode raises the flag at step 2 ...
+    held = np.full((j, t, 1), -1, np.int32)
+    held[:, 3:] = 7                           # ... and holds from step 3
+    pk = np.zeros((j, t, 1, 3), np.float32)
+    pk[:, :, 0, 2] = np.arange(t) * 0.01      # the clean path: 1 cm a step along z
+    act[2, 0, 0] = 0.5                        # episode 2 is noisy: its flag-down step 1 sits at z 0.035
+    pk[2, 1, 0, 2] = 0.035
+    rep = fa.report({"actions": act, "held": held, "picker_q": pk}, lift=2)
+    assert rep["clean_episodes"] == 2 and rep["clean_first_grasp_step"] == 3
+    assert rep["flag_down_pre_grasp_states"] == {"all": 6, "clean": 4}   # steps 0 and 1 of each episode
+    (s3, s4) = rep["steps"]
+    assert s3["step"] == 3 and s4["step"] == 4
+    # held step 3 (z 0.03): the clean flag-down states end at z 0.01; the noisy one is 5 mm away
+    assert s3["picker_m"]["flag_down_clean"] == pytest.approx(0.02)
+    assert s3["picker_m"]["flag_down_all"] == pytest.approx(0.005)
+    assert s4["picker_m"]["flag_down_all"] == pytest.approx(0.005)       # z 0.04 against 0.035
+    assert s4["picker_m"]["flag_down_clean"] == pytest.approx(0.03)
+    images = np.zeros((j, t + 1, 2, 2, 3), np.uint8)
+    images[0, 3] = 10                         # the first held image differs from the flag-down ones by 10 per pixel
+    rep = fa.report({"actions": act, "held": held, "picker_q": pk, "images": images}, lift=1)
+    assert rep["steps"][0]["image_rms"]["flag_down_all"] == pytest.approx(10.0)
+    act[:, :, 3] = -1.0                      # a clean episode that never grasps: nothing to compare
+    with pytest.raises(ValueError, match="never grasps"):
+        fa.report({"actions": act, "held": np.full((j, t, 1), -1, np.int32), "picker_q": pk})
