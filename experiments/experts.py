@@ -59,7 +59,8 @@ def cmd_generate(args) -> None:
     out = args.out or ROOT / "data" / "demos" / f"{env.name}_{args.obs}_{args.episodes}"
     print(f"[experts] {env.name}: {args.episodes} episodes x {env.horizon} steps, obs={args.obs}, "
           f"batch {env.num_envs}, grid {env.task.nx}x{env.task.ny}, {device_name()}")
-    data = demos.generate(env, params, jax.random.key(args.seed), args.episodes, progress=progress, noise=args.noise)
+    data = demos.generate(env, params, jax.random.key(args.seed), args.episodes, progress=progress, noise=args.noise,
+                          noise_holding=args.noise_holding)
     npz, man = demos.save(data, out)
     mb = npz.stat().st_size / 2**20
     print(f"[experts] p_hat(H): {fmt(data.meta['normalized_performance'])} (paper expert {PAPER.get(env.name, '?')})")
@@ -109,6 +110,8 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.0, help="DART noise: std of the Gaussian added to the "
                     "executed picker moves, spread from 0 to this over each batch (demos.generate)")
+    ap.add_argument("--noise-holding", action="store_true", help="put the noise only on the moves of pickers that "
+                    "hold a particle: the approach and the grasp stay the expert's (train.py --demo-noise-holding)")
     args = ap.parse_args(argv)
     if args.batch is None:
         args.batch = min(args.episodes, 100 if jax.default_backend() == "gpu" else 8)

@@ -23,6 +23,11 @@ flag-up state is not reported: the low-noise episodes of a batch are near copies
 near.)
 
     python experiments/flag_alias_report.py DEMO_PATH [--lift 6] [--out experiments/results/flag_alias_cpu.json]
+
+flag_alias_cpu.json was made on the CPU from a set like gpu_learn.sh's (noise spread 0..0.08 over each batch):
+    python experiments/experts.py --env cloth_fold_diag --obs image --episodes 100 --batch 50 --noise 0.08 \
+        --out /tmp/alias/diag_image_100_n08
+    python experiments/flag_alias_report.py /tmp/alias/diag_image_100_n08 --out experiments/results/flag_alias_cpu.json
 """
 
 from __future__ import annotations

@@ -57,12 +57,14 @@ def learning_gpu() -> str:
         env = r["env"] + (f" ({', '.join(r['env_overrides'])})" if r.get("env_overrides") else "")
         obs = r["obs_mode"] + (f", {r['encoder']} encoder" if r["obs_mode"] == "image" else "") \
             + (f", {r['compute_dtype']}" if r.get("compute_dtype", "float32") != "float32" else "")
-        rows.append(f"| {env} | {obs} | {r['algo']} | {r['budget']} | {r['seeds']} × "
+        algo = r["algo"] + (", reward norm" if r.get("reward_norm") and r["budget"] == "paper" else "")
+        rows.append(f"| {env} | {obs} | {algo} | {r['budget']} | {r['seeds']} × "
                     f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** "
                     f"| {_paper_entry(r['env'], r['obs_mode'], r['algo'])} "
                     f"| {r.get('random_p_hat', float('nan')):.3f} | {r.get('expert_p_hat', float('nan')):.3f} "
                     f"| {done} | {r['demo_episodes']:,} "
-                    f"(noise {r['demo_noise']}) | {r['device']} | {r['commit']} |")
+                    f"(noise {r['demo_noise']}{', holding only' if r.get('demo_noise_holding') else ''}) "
+                    f"| {r['device']} | {r['commit']} |")
     return "\n".join(rows)
 
 

@@ -114,12 +114,15 @@ def test_experts_cli_writes_dataset(tmp_path, cache):
     out = tmp_path / "cli"
     env = {**os.environ, "DMFD_CACHE": str(cache), "JAX_PLATFORMS": "cpu"}
     r = subprocess.run([sys.executable, str(ROOT / "experiments" / "experts.py"), "--env", "straighten_rope",
-                        "--episodes", "2", "--horizon", "4", "--bank-size", "4", "--out", str(out)],
+                        "--episodes", "2", "--horizon", "4", "--bank-size", "4", "--out", str(out),
+                        "--noise", "0.1", "--noise-holding"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "p_hat(H): mean" in r.stdout
     data = demos.load(out)
     assert data.episodes == 2 and data.horizon == 4
+    # the noise settings reach the generator, and its manifest says so (what gpu_learn.sh's NOISE_HOLDING relies on)
+    assert data.meta["noise"] == 0.1 and data.meta["noise_holding"] is True
 
 
 def test_dart_noise_moves_only_the_pickers(rope):

@@ -79,13 +79,17 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
     rec = mod.collect(tmp_path / "done", "r")
     assert rec["complete"] is True and rec["mean"] == 0.6 and "superseded_evals" not in rec and "note" not in rec
     assert "grasps" not in rec  # no grasp report
-    ep = lambda g, gap: {"first_grasp_step": [g], "least_reach_gap_flag_up_m": [gap], "steps_held": [1]}  # noqa: E731
+    ep = lambda g, gap, held: {"first_grasp_step": [g], "least_reach_gap_flag_up_m": [gap],  # noqa: E731
+                               "last_held_step": [g + held - 1 if g >= 0 else -1], "steps_held": [held]}
     summary = {"episodes": 2, "no_picker_held": 1}
     (tmp_path / "done" / "r" / "grasp_report.json").write_text(json.dumps(
-        {"policy": [[ep(4, -0.005)], [ep(-1, 0.008)]], "policy_summary": summary, "expert": []}))
+        {"policy": [[ep(4, -0.005, 3)], [ep(-1, 0.008, 0)]], "policy_summary": summary, "expert": []}))
     rec = mod.collect(tmp_path / "done", "r")
+    # a seed that grasped at step 4 and let go after 3 steps, and one that never grasped
     assert rec["grasps"] == {"first_grasp_step": [[[4]], [[-1]]], "least_reach_gap_flag_up_m": [[[-0.005]], [[0.008]]],
-                             "summary": summary}
+                             "last_held_step": [[[6]], [[-1]]], "steps_held": [[[3]], [[0]]], "summary": summary}
+    # config.json without the fields: the paper budget's defaults
+    assert rec["reward_norm"] is False and rec["demo_noise_holding"] is False
     assert rec["demo_episodes"] is None  # no manifest and no count in config.json: unknown, not made up
     _gpu_run(tmp_path / "empty", [])
     with pytest.raises(ValueError, match="no evaluation"):
@@ -133,25 +137,30 @@ def test_collect_learn_command_names_the_scripts_changed_variables_and_overrides
            "chunk_env_steps": 20000, "env_overrides": ["object.resolution=120"]}
     assert mod.script_vars(cfg) == 'DEMOS=8000 NOISE=0 CHUNK=20000 SET="object.resolution=120"'
     assert mod.script_vars({"num_seeds": 3, "env_overrides": []}) == ""  # the script's defaults: nothing to add
+    assert mod.script_vars({"demo_noise_holding": True}) == "NOISE_HOLDING=1"  # as gpu_learn.sh reads it
+    assert mod.script_vars({"demo_noise_holding": False}) == ""
 
 
-def test_collect_learn_keeps_runs_that_differ_by_encoder_or_dtype_as_two_records(tmp_path, monkeypatch):
-    # --agent.encoder code on the same task and length is another result, not a re-measurement of the paper's
+def test_collect_learn_keeps_runs_that_differ_by_encoder_dtype_or_reward_norm_as_two_records(tmp_path, monkeypatch):
+    # --agent.encoder code (or --reward-norm True) on the same task and length is another result, not a
+    # re-measurement of the paper's
     mod = load_script("device/collect_learn")
     monkeypatch.setattr(mod, "RESULTS", tmp_path / "learning_gpu.json")
     evals = [_ev(10, 0.0, 0.2)]
     recs = []
-    for i, agent in enumerate(({"encoder": "paper", "compute_dtype": "float32"},
-                               {"encoder": "code", "compute_dtype": "float32"},
-                               {"encoder": "code", "compute_dtype": "bfloat16"})):
+    for i, (agent, rnorm) in enumerate((({"encoder": "paper", "compute_dtype": "float32"}, False),
+                                        ({"encoder": "code", "compute_dtype": "float32"}, False),
+                                        ({"encoder": "code", "compute_dtype": "bfloat16"}, False),
+                                        ({"encoder": "code", "compute_dtype": "bfloat16"}, True))):
         _gpu_run(tmp_path / str(i), evals)
         cfg_path = tmp_path / str(i) / "r" / "config.json"
-        cfg_path.write_text(json.dumps({**json.loads(cfg_path.read_text()), "agent": agent}))
+        cfg_path.write_text(json.dumps({**json.loads(cfg_path.read_text()), "agent": agent, "reward_norm": rnorm}))
         recs.append(mod.collect(tmp_path / str(i), "r"))
         mod.merge(recs[-1])
-    assert [(r["encoder"], r["compute_dtype"]) for r in recs] == [("paper", "float32"), ("code", "float32"),
-                                                                  ("code", "bfloat16")]
-    assert len(json.loads((tmp_path / "learning_gpu.json").read_text())) == 3
+    assert [(r["encoder"], r["compute_dtype"], r["reward_norm"]) for r in recs] == [
+        ("paper", "float32", False), ("code", "float32", False), ("code", "bfloat16", False),
+        ("code", "bfloat16", True)]
+    assert len(json.loads((tmp_path / "learning_gpu.json").read_text())) == 4
     mod.merge({**recs[1], "mean": 0.9})  # the same run measured again replaces its record only
     rows = json.loads((tmp_path / "learning_gpu.json").read_text())
-    assert len(rows) == 3 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.9]
+    assert len(rows) == 4 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.1, 0.9]

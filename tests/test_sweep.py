@@ -149,21 +149,27 @@ def test_table_takes_a_learning_results_file_with_its_episodes(tmp_path, capsys)
     assert row.paper == table.paper_stats("straighten_rope", "state", "dmfd")
 
 
-def test_table_keeps_a_gpu_run_with_another_encoder_as_its_own_setting(tmp_path, capsys):
+def test_table_keeps_a_gpu_run_with_another_encoder_or_reward_scale_as_its_own_setting(tmp_path, capsys):
     # learning_gpu.json: the paper encoder's 50k run and the public code encoder's 60k run of one task are two
     # settings (the longer one must not stand in for the paper's network); the encoder shows in the label
     run = {"env": "cloth_fold_diag", "obs_mode": "image", "algo": "dmfd", "env_steps": 50000, "encoder": "paper",
            "compute_dtype": "float32", "per_seed_final_p_hat": [0.9], "per_episode_p_hat": [[0.9, 0.9]]}
     code = {**run, "env_steps": 60000, "encoder": "code", "per_episode_p_hat": [[0.6, 0.6]]}
     bf16 = {**code, "compute_dtype": "bfloat16", "per_episode_p_hat": [[0.5, 0.5]]}
-    (tmp_path / "learning.json").write_text(json.dumps([run, code, bf16]))
+    # the CPU budget's reward normalisation on a paper-budget run is another setting too
+    rnorm = {**run, "budget": "paper", "reward_norm": True, "env_steps": 40000, "per_episode_p_hat": [[0.8, 0.8]]}
+    hold = {**rnorm, "demo_noise_holding": True, "env_steps": 30000, "per_episode_p_hat": [[0.7, 0.7]]}
+    (tmp_path / "learning.json").write_text(json.dumps([run, code, bf16, rnorm, hold]))
     rows = table.table_rows(table.load_records([str(tmp_path / "learning.json")]))
     assert "left out" not in capsys.readouterr().err
     assert [(r.setting, r.env_steps, r.ours["mean"]) for r in rows] == [
         ("Cloth Fold Diagonal Unpinned, image", 50000, pytest.approx(0.9)),
         ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code]", 60000, pytest.approx(0.6)),
         ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code, agent.compute_dtype=bfloat16]", 60000,
-         pytest.approx(0.5))]
+         pytest.approx(0.5)),
+        ("Cloth Fold Diagonal Unpinned, image [reward_norm=True]", 40000, pytest.approx(0.8)),
+        ("Cloth Fold Diagonal Unpinned, image [reward_norm=True, demo_noise_holding=True]", 30000,
+         pytest.approx(0.7))]
     assert all(r.paper == table.paper_stats("cloth_fold_diag", "image", "dmfd") for r in rows)
 
 

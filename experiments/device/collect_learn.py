@@ -54,7 +54,8 @@ def read_csv(path: Path) -> list[dict]:
 
 # gpu_learn.sh's variables with the script's defaults, and the config.json field each sets: the record's command
 # names those a run changed, so that it reruns the same run
-SCRIPT_VARS = {"DEMOS": ("demo_episodes", 2000), "NOISE": ("demo_noise", 0.08), "SEEDS": ("num_seeds", 3),
+SCRIPT_VARS = {"DEMOS": ("demo_episodes", 2000), "NOISE": ("demo_noise", 0.08),
+               "NOISE_HOLDING": ("demo_noise_holding", False), "SEEDS": ("num_seeds", 3),
                "TOTAL": ("total_env_steps", 60000), "CHUNK": ("chunk_env_steps", 10000)}
 
 
@@ -68,7 +69,9 @@ def script_vars(cfg: dict) -> str:
     out = []
     for var, (field, default) in SCRIPT_VARS.items():
         if cfg.get(field) is not None and cfg[field] != default:
-            out.append(f"{var}={cfg[field]:g}" if isinstance(cfg[field], float) else f"{var}={cfg[field]}")
+            v = cfg[field]
+            out.append(f"{var}={int(v)}" if isinstance(v, bool) else f"{var}={v:g}" if isinstance(v, float)
+                       else f"{var}={v}")
     if cfg.get("env_overrides"):  # the script's SET (spec overrides of the demos and the run)
         out.append(f'SET="{" ".join(cfg["env_overrides"])}"')
     return " ".join(out)
@@ -105,7 +108,9 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
            "per_seed_final_p_hat": ev["eval_seed_means"], "mean": ev["eval_mean"],
            "min": min(ev["eval_seed_means"]), "env_steps": final["env_steps"],
            "demo_episodes": demo.get("episodes", cfg.get("demo_episodes")),
-           "demo_noise": demo.get("noise", cfg.get("demo_noise")), "buffer_capacity": cfg.get("buffer_capacity"),
+           "demo_noise": demo.get("noise", cfg.get("demo_noise")),
+           "demo_noise_holding": bool(demo.get("noise_holding", cfg.get("demo_noise_holding", False))),
+           "buffer_capacity": cfg.get("buffer_capacity"),
            "wall_s": float(fields["wall_s"]), "device": device, "commit": fields.get("commit", "unknown"),
            "command": " ".join(x for x in (f"COMMIT={fields.get('commit')} {limit}NAME={name}",
                                            f"ENV={final['env']} OBS={final['obs_mode']}", script_vars(cfg),
@@ -115,6 +120,8 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
            # the network choices a run may change from the budget's (--agent.encoder code: the public code's
            # encoder; --agent.compute-dtype bfloat16): records of two such runs are two rows, not one replaced
            "encoder": agent.get("encoder"), "compute_dtype": agent.get("compute_dtype"),
+           # --reward-norm True (the CPU budget's knob on the paper's budget): another setting, another row
+           "reward_norm": bool(cfg.get("reward_norm", False)),
            "curve": [_point(c) for c in curve]}
     if "eval_phat" in ev:  # [seeds][episodes]: what make_table.py pools into Table I's statistics
         rec["per_episode_p_hat"] = ev["eval_phat"]
@@ -130,10 +137,10 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
     grasps = run / "grasp_report.json"  # gpu_learn.sh's replay of the final evaluation (a finished run only)
     if grasps.exists():
         rep = json.loads(grasps.read_text())
-        # per seed, per episode, per picker: where a seed scores 0 these say whether it grasped and how far out of
-        # reach it raised the flag (experiments/grasp_report.py)
+        # per seed, per episode, per picker: where a seed scores 0 these say whether it grasped, how far out of
+        # reach it raised the flag, and whether it let go early (experiments/grasp_report.py)
         rec["grasps"] = {k: [[e.get(k) for e in seed] for seed in rep["policy"]]
-                         for k in ("first_grasp_step", "least_reach_gap_flag_up_m")}
+                         for k in ("first_grasp_step", "least_reach_gap_flag_up_m", "last_held_step", "steps_held")}
         rec["grasps"]["summary"] = rep["policy_summary"]
     if superseded:
         rec["superseded_evals"] = [_point(c) for c in superseded]
@@ -142,9 +149,10 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
     return rec
 
 
-# a run on an overridden task (another grid) or with another encoder / dtype is its own record, not a
-# replacement of the default one's
-KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "env_steps", "device")
+# a run on an overridden task (another grid) or with another encoder / dtype / reward scale / demo noise is its own
+# record, not a replacement of the default one's
+KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "reward_norm", "demo_noise_holding",
+       "env_steps", "device")
 
 
 def merge(rec: dict) -> None:

@@ -5,8 +5,10 @@
 # command) DART-noised at 0.08 (the paper's demos are noise-free; experts.py spreads the noise 0..0.08 over
 # each batch of 100 episodes, train.py's own demos over its 50 envs). Extra arguments go to train.py (they win).
 #   COMMIT=<sha> NAME=diag_image_60k [ENV=cloth_fold_diag OBS=image] bash experiments/device/gpu_learn.sh [--reward-norm True ...]
-# Other runs set what differs: NOISE (demo noise, 0.08), SEEDS (3), TOTAL (60000 env steps), CHUNK (10000: the
-# chunk, evaluation and checkpoint period), e.g. Straighten Rope with the paper's 8000 noise-free demos:
+# Other runs set what differs: NOISE (demo noise, 0.08), NOISE_HOLDING (1: the noise only on the moves of a picker
+# that holds a particle, so the approach and the grasp are the expert's; 0, the default, every move), SEEDS (3),
+# TOTAL (60000 env steps), CHUNK (10000: the chunk, evaluation and checkpoint period), e.g. Straighten Rope with
+# the paper's 8000 noise-free demos:
 #   COMMIT=<sha> NAME=rope_5seeds ENV=straighten_rope OBS=state DEMOS=8000 NOISE=0 SEEDS=5 TOTAL=3000000 \
 #     CHUNK=20000 bash experiments/device/gpu_learn.sh
 # (the first run passed --buffer-capacity 250000, below the preset's 600,000 image transitions; the record
@@ -23,7 +25,12 @@ export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda}
 export DMFD_COMMIT=${COMMIT:-unknown}  # the machine's tree has no .git or a stale one (provenance.commit)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 NAME=${NAME:-diag_image_60k} ENV=${ENV:-cloth_fold_diag} OBS=${OBS:-image} DEMOS=${DEMOS:-2000} LIMIT=${LIMIT:-540}
-NOISE=${NOISE:-0.08} SEEDS=${SEEDS:-3} TOTAL=${TOTAL:-60000} CHUNK=${CHUNK:-10000} SET=${SET:-}
+NOISE=${NOISE:-0.08} NOISE_HOLDING=${NOISE_HOLDING:-0} SEEDS=${SEEDS:-3} TOTAL=${TOTAL:-60000} CHUNK=${CHUNK:-10000}
+SET=${SET:-}
+HOLD_DEMO=(); HOLD_RUN=(); HOLD_NAME=""
+if [[ $NOISE_HOLDING == 1 || $NOISE_HOLDING == True ]]; then
+  HOLD_DEMO=(--noise-holding); HOLD_RUN=(--demo-noise-holding True); HOLD_NAME=_holding
+fi
 # SET: spec overrides for the demos and the run alike (e.g. SET=object.resolution=120), in the demo set's name
 SET_ARGS=(); [[ -n $SET ]] && SET_ARGS=(--env-overrides $SET)
 RUN=/tmp/runs/$NAME
@@ -32,10 +39,10 @@ if [[ -d .devwarp/py ]]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
-DEMO_SET=/tmp/demos/${ENV}_${OBS}_${DEMOS}_noise${NOISE}${SET:+_${SET// /_}}  # what the set is, in its name
+DEMO_SET=/tmp/demos/${ENV}_${OBS}_${DEMOS}_noise${NOISE}${HOLD_NAME}${SET:+_${SET// /_}}  # what the set is, in its name
 if [[ ! -f $DEMO_SET.npz ]]; then  # written under another name and renamed once whole: a kill leaves no set
   if ! timeout "$LIMIT" python3 experiments/experts.py --env "$ENV" --obs "$OBS" \
-      --episodes "$DEMOS" --noise "$NOISE" "${SET_ARGS[@]}" --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
+      --episodes "$DEMOS" --noise "$NOISE" "${HOLD_DEMO[@]}" "${SET_ARGS[@]}" --out "$DEMO_SET.partial" 2>&1 | tee "$OUT/$NAME.demos.log" | tail -n 3; then
     echo "gpu_learn: the demo set was not made (log: $NAME.demos.log)"; exit 1
   fi
   mv "$DEMO_SET.partial.json" "$DEMO_SET.json" && mv "$DEMO_SET.partial.npz" "$DEMO_SET.npz"
@@ -45,7 +52,7 @@ left=$(( LIMIT - ($(date +%s) - start) ))
 timeout $(( left > 1 ? left : 1 )) python3 experiments/train.py --env "$ENV" --obs-mode "$OBS" \
   --algo dmfd --budget paper --num-seeds "$SEEDS" --total-env-steps "$TOTAL" --chunk-env-steps "$CHUNK" \
   --eval-every "$CHUNK" --checkpoint-every "$CHUNK" --demos-path "$DEMO_SET" --demo-episodes "$DEMOS" \
-  --demo-noise "$NOISE" --run-dir "$RUN" "${SET_ARGS[@]}" \
+  --demo-noise "$NOISE" "${HOLD_RUN[@]}" --run-dir "$RUN" "${SET_ARGS[@]}" \
   --no-progress "$@" 2>&1 | tee -a "$OUT/$NAME.log" | tail -n 30
 echo "wall_s $(( $(date +%s) - start )) commit ${COMMIT:-unknown} limit $LIMIT args $*" | tee "$OUT/$NAME.wall.txt"
 # a finished run: each seed's final evaluation replayed with its grasps (grasp_report.json in the run folder): where

@@ -275,13 +275,17 @@ RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its outp
 def _run_variant(r: dict) -> tuple[str, ...]:
     """What sets a learning results record's run apart from the spec's task and the budget's network: its env
     overrides, then the agent choices a GPU run may change (collect_learn.py records them), e.g.
-    ``("agent.encoder=code",)``. A run with the public code's encoder is another setting of Table I, not a
-    longer run of the paper's."""
+    ``("agent.encoder=code",)``, and a paper-budget run's reward normalisation and holding-only demo noise. A run
+    with the public code's encoder is another setting of Table I, not a longer run of the paper's."""
     agent = []
     if r.get("obs_mode") == "image" and r.get("encoder", "paper") != "paper":
         agent.append(f"agent.encoder={r['encoder']}")
     if r.get("compute_dtype", "float32") != "float32":
         agent.append(f"agent.compute_dtype={r['compute_dtype']}")
+    if r.get("budget") == "paper" and r.get("reward_norm"):  # the CPU budget's knob: the paper's budget has none
+        agent.append("reward_norm=True")
+    if r.get("budget") == "paper" and r.get("demo_noise_holding"):  # DART noise on the holding moves only
+        agent.append("demo_noise_holding=True")
     return record_overrides(r) + tuple(agent)
 
 
