@@ -6,7 +6,9 @@
 # each batch of 100 episodes, train.py's own demos over its 50 envs). Extra arguments go to train.py (they win).
 #   COMMIT=<sha> NAME=diag_image_60k [ENV=cloth_fold_diag OBS=image] bash experiments/device/gpu_learn.sh [--reward-norm True ...]
 # Other runs set what differs: NOISE (demo noise, 0.08), NOISE_HOLDING (1: the noise only on the moves of a picker
-# that holds a particle, so the approach and the grasp are the expert's; 0, the default, every move), SEEDS (3),
+# that holds a particle, so the approach and the grasp are the expert's; 0, the default, every move; on the CPU
+# budget's diagonal state runs it left the approach uncovered and every seed missed its grasp,
+# experiments/results/learning_cpu_noise_holding_diag.json), SEEDS (3),
 # TOTAL (60000 env steps), CHUNK (10000: the chunk, evaluation and checkpoint period), e.g. Straighten Rope with
 # the paper's 8000 noise-free demos:
 #   COMMIT=<sha> NAME=rope_5seeds ENV=straighten_rope OBS=state DEMOS=8000 NOISE=0 SEEDS=5 TOTAL=3000000 \
