@@ -96,7 +96,6 @@ class FoldPlan:
     rise: float = 0.5            # normalised upward speed after release
     tol: float = 2e-3            # position tolerance of the approach phases (m)
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
-    grasp_tol_y: float = 0.0     # > 0: grasp_tol is horizontal only and the height must be within this (m)
     press: float = 0.0           # descend this far below the grasp point with the flag up (m); 0: flag at GRASP
     grasp_steps: int = 1         # env steps holding still with the flag up before the fold starts
 
@@ -145,11 +144,7 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         # PHASE TRANSITIONS (evaluated on the current state)
         phase, k = es.phase, es.k
         xz_ok = jnp.all(jnp.linalg.norm((over - pk)[..., [0, 2]], axis=-1) < plan.tol, axis=-1)
-        if plan.grasp_tol_y > 0:  # a wide horizontal tolerance, the height still to the reach's margin
-            at_grasp = jnp.all((jnp.linalg.norm((grasp - pk)[..., [0, 2]], axis=-1) < (plan.grasp_tol or plan.tol))
-                               & (jnp.abs((grasp - pk)[..., 1]) < plan.grasp_tol_y), axis=-1)
-        else:
-            at_grasp = jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < (plan.grasp_tol or plan.tol), axis=-1)
+        at_grasp = jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < (plan.grasp_tol or plan.tol), axis=-1)
         if plan.press > 0:  # the descent ends at the pressed height, whatever the horizontal tolerance
             at_grasp = at_grasp & jnp.all(jnp.abs((grasp - pk)[..., 1]) < 0.25 * plan.press, axis=-1)
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
