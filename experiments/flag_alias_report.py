@@ -39,8 +39,6 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def first_grasp(held: np.ndarray) -> np.ndarray:
     """held [J, T, P] (-1 none) -> [J]: the first step at whose start some picker holds a particle (T if none)."""
@@ -72,7 +70,7 @@ def report(arrays: dict, lift: int = 6) -> dict:
     if g0 >= t:
         raise ValueError("the clean episode (episode 0) never grasps: nothing to compare")
     steps = [s for s in range(g0, min(g0 + lift, t)) if (held[0, s] >= 0).any()]
-    feats = {"picker_m": pk[..., 0, :].reshape(j, t, -1)}
+    feats = {"picker_m": pk.reshape(j, t, -1)}  # every picker's position (the diagonal tasks have one)
     if "images" in arrays:  # o_t before action t: images[:, :T]
         feats["image_rms"] = arrays["images"][:, :t].reshape(j, t, -1)
     out = {"episodes": int(j), "clean_episodes": int(clean.sum()), "clean_first_grasp_step": g0,
