@@ -98,6 +98,8 @@ class FoldPlan:
     grasp_tol: float = 0.0       # grasp once this close to the grasp point (m); 0: ``tol``
     press: float = 0.0           # descend this far below the grasp point with the flag up (m); 0: flag at GRASP
     grasp_steps: int = 1         # env steps holding still with the flag up before the fold starts
+    zone: float = 0.0            # flag up wherever every picker is this close (3-D) to its grasp point, any phase
+                                 # before the fold; a grasp made there starts it (m); 0: off
 
 
 def arc_point(start, end, u, y_max, lift=0.0):
@@ -149,6 +151,14 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
             at_grasp = at_grasp & jnp.all(jnp.abs((grasp - pk)[..., 1]) < 0.25 * plan.press, axis=-1)
         nxt = jnp.where((phase == APPROACH) & xz_ok, DESCEND, phase)
         nxt = jnp.where((nxt == DESCEND) & at_grasp, GRASP, nxt)
+        # ``zone``: with DART noise the flight passes near the grasp point with the flag down, where the first held
+        # steps of the arc are (the eased arc barely lifts): in a 32 x 32 image such states look alike and a
+        # policy let go after grasping (experiments/flag_alias_report.py). With a zone, every state within it is
+        # labelled flag up, and a particle grasped anywhere in it (the nearest within reach) starts the grasp.
+        pre_fold = (nxt == APPROACH) | (nxt == DESCEND)
+        in_zone = pre_fold & jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < plan.zone, axis=-1)
+        if plan.zone > 0:
+            nxt = jnp.where(pre_fold & jnp.all(s.held >= 0, axis=-1), GRASP, nxt)
         # ``grasp_steps``: still steps with the flag up between the descent and the arc's first rise; with one,
         # an imitator that blends the grasp step into its neighbours lifts before its flag is up
         start_fold = (phase == GRASP) & (k >= plan.grasp_steps)
@@ -171,6 +181,8 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         move = move_towards(target, pk, cfg)
         move = jnp.where((nxt == RELEASE)[:, None, None], jnp.asarray([0.0, plan.rise, 0.0]), move)
         hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD) | ((nxt == DESCEND) & (plan.press > 0))
+        if plan.zone > 0:
+            hold = hold | in_zone
         pick = jnp.broadcast_to(jnp.where(hold, 1.0, -1.0)[:, None, None], (e, p, 1))
         return (es.replace(phase=nxt, k=k + 1, start=start, end=end, steps=steps),
                 jnp.concatenate([move, pick], -1).reshape(e, 4 * p))

@@ -128,9 +128,9 @@ class DiagonalPlan(FoldPlan):
 # unpinned task it learned worse with it (experiments/results/learning_cpu_press_unpinned.json; the runs of
 # the plans as they are here are in learning_cpu.json).
 UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), hover=0.161, tol=0.01,
-                             grasp_tol=0.015)
+                             grasp_tol=0.015, zone=0.03)
 # the layer lands over the pin box: release higher
-PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0, press=0.012)
+PINNED_PLAN = dataclasses.replace(UNPINNED_PLAN, drop_gap=3.0, press=0.012, zone=0.0)
 
 
 def default_grid_scale(n: int) -> float:
