@@ -152,6 +152,7 @@ def test_dart_noise_only_while_holding(cache):
     held = demos.generate(env, params, jax.random.key(0), 3, noise=0.5, noise_holding=True)
     a, b = clean.arrays["actions"], held.arrays["actions"]
     assert held.meta["noise_holding"] is True
+    assert clean.meta["expert_plan"] is None  # the rope's expert has no plan dataclass
     # until a picker first holds a particle the episode is the clean expert's (same key, no noise yet)
     free = ~(held.arrays["held"] >= 0).any(-1)                     # [J, T]: no picker holds anything
     first = np.argmin(free, axis=1)                                # the step of the first grasp

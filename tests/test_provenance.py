@@ -54,8 +54,10 @@ def test_collect_learn_keeps_a_run_its_limit_stopped_and_every_redone_step(tmp_p
     mod = load_script("device/collect_learn")
     # call 1 killed after its first evaluation, before a checkpoint; call 2 started again and got one further
     _gpu_run(tmp_path, [_ev(10, 0.0, 0.2), _ev(10, 0.4, 0.6), _ev(20, 0.1, 0.3)])
-    (tmp_path / "r.demos.json").write_text(json.dumps({"episodes": 7, "noise": 0.08, "generated_s": 3.5}))
+    (tmp_path / "r.demos.json").write_text(json.dumps({"episodes": 7, "noise": 0.08, "generated_s": 3.5,
+                                                       "expert_plan": {"zone": 0.03, "tol": 0.01}}))
     rec = mod.collect(tmp_path, "r", "a note")
+    assert rec["demo_expert_zone"] == 0.03  # the manifest's expert plan
     assert rec["complete"] is False and rec["target_env_steps"] == 30 and rec["env_steps"] == 20
     assert rec["per_seed_final_p_hat"] == [0.1, 0.3] and rec["mean"] == 0.2 and rec["min"] == 0.1
     assert [c["eval_mean"] for c in rec["curve"]] == [0.5, 0.2]  # the redone step's last evaluation
@@ -90,6 +92,7 @@ def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
                              "last_held_step": [[[6]], [[-1]]], "steps_held": [[[3]], [[0]]], "summary": summary}
     # config.json without the fields: the paper budget's defaults
     assert rec["reward_norm"] is False and rec["demo_noise_holding"] is False
+    assert rec["demo_expert_zone"] == 0.0  # no manifest: the zone's field is newer than any such run
     assert rec["demo_episodes"] is None  # no manifest and no count in config.json: unknown, not made up
     _gpu_run(tmp_path / "empty", [])
     with pytest.raises(ValueError, match="no evaluation"):

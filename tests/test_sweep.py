@@ -159,7 +159,10 @@ def test_table_keeps_a_gpu_run_with_another_encoder_or_reward_scale_as_its_own_s
     # the CPU budget's reward normalisation on a paper-budget run is another setting too
     rnorm = {**run, "budget": "paper", "reward_norm": True, "env_steps": 40000, "per_episode_p_hat": [[0.8, 0.8]]}
     hold = {**rnorm, "demo_noise_holding": True, "env_steps": 30000, "per_episode_p_hat": [[0.7, 0.7]]}
-    (tmp_path / "learning.json").write_text(json.dumps([run, code, bf16, rnorm, hold]))
+    # demos of the expert with a flag zone: another setting (a zone of 0, the field's backfill, is none)
+    zone = {**rnorm, "demo_expert_zone": 0.03, "env_steps": 20000, "per_episode_p_hat": [[0.6, 0.6]]}
+    (tmp_path / "learning.json").write_text(json.dumps([run, code, bf16, {**rnorm, "demo_expert_zone": 0.0}, hold,
+                                                        zone]))
     rows = table.table_rows(table.load_records([str(tmp_path / "learning.json")]))
     assert "left out" not in capsys.readouterr().err
     assert [(r.setting, r.env_steps, r.ours["mean"]) for r in rows] == [
@@ -168,6 +171,7 @@ def test_table_keeps_a_gpu_run_with_another_encoder_or_reward_scale_as_its_own_s
         ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code, agent.compute_dtype=bfloat16]", 60000,
          pytest.approx(0.5)),
         ("Cloth Fold Diagonal Unpinned, image [reward_norm=True]", 40000, pytest.approx(0.8)),
+        ("Cloth Fold Diagonal Unpinned, image [reward_norm=True, demo_expert_zone=0.03]", 20000, pytest.approx(0.6)),
         ("Cloth Fold Diagonal Unpinned, image [reward_norm=True, demo_noise_holding=True]", 30000,
          pytest.approx(0.7))]
     assert all(r.paper == table.paper_stats("cloth_fold_diag", "image", "dmfd") for r in rows)

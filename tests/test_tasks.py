@@ -434,3 +434,66 @@ def test_diagonal_expert_grasps_on_a_pressing_descent_where_its_plan_presses(nam
         assert a[0, 1] < 0 and dy == pytest.approx(a[0, 1] * reach, abs=1e-4) and dy < -0.5 * plan.press
     else:
         assert abs(dy) < 2e-3
+
+
+def test_unpinned_expert_raises_its_flag_anywhere_in_its_zone_and_folds_from_a_grasp_made_there(cache):
+    """UNPINNED_PLAN.zone: the flag is up wherever the picker is within the zone of its grasp point before the
+    fold (so DART-noised demos never label a state beside the first held ones flag down), a grasp made there
+    starts the fold, and outside it (or with no zone) the approach keeps its flag down."""
+    import dataclasses
+
+    from dmfd_jax.tasks import cloth_fold, cloth_fold_diag
+
+    plan = cloth_fold_diag.UNPINNED_PLAN
+    assert plan.zone > plan.grasp_tol and cloth_fold_diag.PINNED_PLAN.zone == 0.0
+    e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, horizon=20, cache_dir=cache)
+    state, _ = e.reset(jax.random.PRNGKey(0), params)
+    g = cloth_fold_diag.grasp_particle(plan, e.task.nx, e.task.ny)
+    point = state.sim.particle_q[:, g] + jnp.asarray(plan.approach)      # [E, 3]: the grasp point
+    step = jax.jit(lambda k, s, a: e.step(k, s, a, params))
+
+    def flag(p, dx):
+        ex = e.task.expert(e, p)
+        st = state.replace(sim=state.sim.replace(picker_q=(point + jnp.asarray([dx, 0.0, 0.0]))[:, None]))
+        es, a = ex.act(jax.random.PRNGKey(0), ex.init(st, params), st, params)
+        return ex, es, st, a, float(np.asarray(a).reshape(-1, 4)[0, 3])
+
+    # 2 cm out at grasp height: outside the approach's 1 cm tolerance, inside the 3 cm zone
+    ex, es, st, a, up = flag(plan, 0.02)
+    assert up > 0 and int(es.phase[0]) == cloth_fold.APPROACH
+    assert flag(dataclasses.replace(plan, zone=0.0), 0.02)[-1] < 0      # no zone: flag down there
+    assert flag(plan, 1.2 * plan.zone)[-1] < 0                            # outside the zone: flag down
+    st, _ = step(jax.random.PRNGKey(1), st, a)
+    assert int(st.sim.held[0, 0]) >= 0, "the flag-up step in the zone did not grasp"
+    es, a = ex.act(jax.random.PRNGKey(2), es, st, params)
+    assert int(es.phase[0]) == cloth_fold.GRASP and np.asarray(a).reshape(-1, 4)[0, 3] > 0
+    st, _ = step(jax.random.PRNGKey(3), st, a)
+    es, a = ex.act(jax.random.PRNGKey(4), es, st, params)
+    assert int(es.phase[0]) == cloth_fold.FOLD and np.asarray(a).reshape(-1, 4)[0, 3] > 0
+
+
+def test_unpinned_expert_zone_leaves_the_clean_episode_as_it_was(cache):
+    """The zone is smaller than the clean flight's last step to the grasp point: without noise the expert with
+    the zone acts as the one without it, bit for bit, through the grasp and the arc's start."""
+    import dataclasses
+
+    from dmfd_jax.tasks import cloth_fold_diag
+
+    e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, horizon=12, cache_dir=cache)
+    step = jax.jit(lambda k, s, a: e.step(k, s, a, params))
+
+    def actions(plan):
+        ex = e.task.expert(e, plan)
+        state, _ = e.reset(jax.random.PRNGKey(0), params)
+        es, out = ex.init(state, params), []
+        for t in range(12):
+            es, a = ex.act(jax.random.PRNGKey(t), es, state, params)
+            state, _ = step(jax.random.PRNGKey(t), state, a)
+            out.append(np.asarray(a))
+        return np.stack(out), np.asarray(state.sim.held)
+
+    (a, held), (b, held0) = actions(cloth_fold_diag.UNPINNED_PLAN), \
+        actions(dataclasses.replace(cloth_fold_diag.UNPINNED_PLAN, zone=0.0))
+    assert (held >= 0).all() and (a[:, 0, 3] > 0).any()  # it grasped within the 12 steps
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(held, held0)

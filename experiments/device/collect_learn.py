@@ -110,6 +110,9 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
            "demo_episodes": demo.get("episodes", cfg.get("demo_episodes")),
            "demo_noise": demo.get("noise", cfg.get("demo_noise")),
            "demo_noise_holding": bool(demo.get("noise_holding", cfg.get("demo_noise_holding", False))),
+           # the fold expert's flag zone (FoldPlan.zone, m) the demos were made with: a manifest written before the
+           # field (no "expert_plan") predates the zone; a task whose expert has no plan has none
+           "demo_expert_zone": float((demo.get("expert_plan") or {}).get("zone", 0.0)),
            "buffer_capacity": cfg.get("buffer_capacity"),
            "wall_s": float(fields["wall_s"]), "device": device, "commit": fields.get("commit", "unknown"),
            "command": " ".join(x for x in (f"COMMIT={fields.get('commit')} {limit}NAME={name}",
@@ -152,7 +155,7 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
 # a run on an overridden task (another grid) or with another encoder / dtype / reward scale / demo noise is its own
 # record, not a replacement of the default one's
 KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "reward_norm", "demo_noise_holding",
-       "env_steps", "device")
+       "demo_expert_zone", "env_steps", "device")
 
 
 def merge(rec: dict) -> None:

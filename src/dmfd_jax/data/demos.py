@@ -188,6 +188,7 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
     if not (np.isfinite(noise) and 0.0 <= noise <= 1.0):
         raise ValueError(f"noise must be in [0, 1] (a std of the normalised action), got {noise}")
     rollout = _rollout_fn(env, noise_holding)
+    plan = env.expert.plan
     e = env.num_envs
     sigma = jnp.asarray(noise * np.arange(e) / max(e - 1, 1), jnp.float32)
     chunks: list[dict[str, np.ndarray]] = []
@@ -221,6 +222,7 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
             "grid": [env.task.nx, env.task.ny], "num_pickers": env.task.num_pickers,
             "generated_s": round(time.perf_counter() - t0, 2), "noise": float(noise),
             "noise_holding": bool(noise_holding),
+            "expert_plan": dataclasses.asdict(plan) if dataclasses.is_dataclass(plan) else None,
             "normalized_performance": summary(p_hat)}
     return Dataset(arrays=arrays, meta=meta)
 

@@ -275,7 +275,8 @@ RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its outp
 def _run_variant(r: dict) -> tuple[str, ...]:
     """What sets a learning results record's run apart from the spec's task and the budget's network: its env
     overrides, then the agent choices a GPU run may change (collect_learn.py records them), e.g.
-    ``("agent.encoder=code",)``, and a paper-budget run's reward normalisation and holding-only demo noise. A run
+    ``("agent.encoder=code",)``, and a paper-budget run's reward normalisation, holding-only demo noise and its demo
+    expert's flag zone. A run
     with the public code's encoder is another setting of Table I, not a longer run of the paper's."""
     agent = []
     if r.get("obs_mode") == "image" and r.get("encoder", "paper") != "paper":
@@ -286,6 +287,8 @@ def _run_variant(r: dict) -> tuple[str, ...]:
         agent.append("reward_norm=True")
     if r.get("budget") == "paper" and r.get("demo_noise_holding"):  # DART noise on the holding moves only
         agent.append("demo_noise_holding=True")
+    if r.get("budget") == "paper" and r.get("demo_expert_zone"):  # demos of the fold expert with a flag zone
+        agent.append(f"demo_expert_zone={r['demo_expert_zone']:g}")
     return record_overrides(r) + tuple(agent)
 
 

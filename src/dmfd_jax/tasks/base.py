@@ -141,10 +141,13 @@ class Expert(NamedTuple):
 
     init(env_state, params) -> expert_state
     act(key, expert_state, env_state, params) -> (expert_state, action [E, A] in [-1, 1])
+    plan: the frozen dataclass of knobs it was built with, if it has one (a demo set's manifest records it,
+          so a set made by another plan of the same task says so)
     """
 
     init: Any
     act: Any
+    plan: Any = None
 
 
 # ------------------------------------------------------------------------------------------

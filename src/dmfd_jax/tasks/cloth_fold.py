@@ -187,7 +187,7 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         return (es.replace(phase=nxt, k=k + 1, start=start, end=end, steps=steps),
                 jnp.concatenate([move, pick], -1).reshape(e, 4 * p))
 
-    return Expert(init=init, act=act)
+    return Expert(init=init, act=act, plan=plan)
 
 
 @dataclasses.dataclass(frozen=True)
