@@ -100,7 +100,10 @@ def main(argv: list[str] | None = None) -> dict:
     data = demos.load(args.path)
     rep = report(data.arrays, args.lift)
     rep = {"env": data.meta.get("env"), "obs_mode": data.meta.get("obs_mode"), "noise": data.meta.get("noise"),
-           "noise_holding": data.meta.get("noise_holding"), **rep,
+           "noise_holding": data.meta.get("noise_holding"),
+           # the set's own p_hat(H) and the expert plan that made it (None: a set made before manifests recorded it)
+           "demo_normalized_performance": data.meta.get("normalized_performance"),
+           "demo_expert_plan": data.meta.get("expert_plan"), **rep,
            "command": "python experiments/flag_alias_report.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "commit": provenance.commit(), "device": provenance.device_name()}
     for r in rep["steps"]:
