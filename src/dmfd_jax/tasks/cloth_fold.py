@@ -154,7 +154,8 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         # ``zone``: with DART noise the flight passes near the grasp point with the flag down, where the first held
         # steps of the arc are (the eased arc barely lifts): in a 32 x 32 image such states look alike and a
         # policy let go after grasping (experiments/flag_alias_report.py). With a zone, every state within it is
-        # labelled flag up, and a particle grasped anywhere in it (the nearest within reach) starts the grasp.
+        # labelled flag up, and a particle grasped anywhere in it (the nearest within reach) moves on to GRASP, so
+        # the fold starts from wherever the grasp was made.
         pre_fold = (nxt == APPROACH) | (nxt == DESCEND)
         in_zone = pre_fold & jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < plan.zone, axis=-1)
         if plan.zone > 0:

@@ -126,7 +126,12 @@ class DiagonalPlan(FoldPlan):
 # the flag as it began the lift missed. ``press`` makes the grasp a descent with the flag up, so a policy that
 # imitates it grasps on the way down from a few millimetres too high. It is the pinned plan's only: on the
 # unpinned task it learned worse with it (experiments/results/learning_cpu_press_unpinned.json; the runs of
-# the plans as they are here are in learning_cpu.json).
+# the plans as they are here are in learning_cpu.json). DART noise on every move breaks the flight's separation from
+# the lift: noisy flight states (flag down) came closer to the first held ones than a 32 x 32 image resolves, and an
+# image policy let go a few steps after its grasp. ``zone`` labels every state that near the grasp point flag up
+# (experiments/results/flag_alias_cpu.json against flag_alias_zone_cpu.json); the clean flight's last step before the
+# grasp lies outside it, so the clean episode is unchanged (tests/test_tasks.py). The pinned plan keeps none: its
+# pressing descent is flag up already, and a zone there is unmeasured.
 UNPINNED_PLAN = DiagonalPlan(inset=5, col_inset=2, approach=(0.0, 0.055, 0.0), hover=0.161, tol=0.01,
                              grasp_tol=0.015, zone=0.03)
 # the layer lands over the pin box: release higher
