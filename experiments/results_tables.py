@@ -58,12 +58,13 @@ def learning_gpu() -> str:
         obs = r["obs_mode"] + (f", {r['encoder']} encoder" if r["obs_mode"] == "image" else "") \
             + (f", {r['compute_dtype']}" if r.get("compute_dtype", "float32") != "float32" else "")
         algo = r["algo"] + (", reward norm" if r.get("reward_norm") and r["budget"] == "paper" else "")
+        demos = f"noise {r['demo_noise']}" + (", holding only" if r.get("demo_noise_holding") else "") \
+            + (f", expert flag zone {100 * r['demo_expert_zone']:g} cm" if r.get("demo_expert_zone") else "")
         rows.append(f"| {env} | {obs} | {algo} | {r['budget']} | {r['seeds']} × "
                     f"{r['episodes_per_seed']} | {seeds} | **{r['mean']:.3f}** "
                     f"| {_paper_entry(r['env'], r['obs_mode'], r['algo'])} "
                     f"| {r.get('random_p_hat', float('nan')):.3f} | {r.get('expert_p_hat', float('nan')):.3f} "
-                    f"| {done} | {r['demo_episodes']:,} "
-                    f"(noise {r['demo_noise']}{', holding only' if r.get('demo_noise_holding') else ''}) "
+                    f"| {done} | {r['demo_episodes']:,} ({demos}) "
                     f"| {r['device']} | {r['commit']} |")
     return "\n".join(rows)
 
