@@ -143,9 +143,8 @@ def noisy_action(key, action: jnp.ndarray, noise: jnp.ndarray, num_pickers: int,
     return jnp.clip(action + n, -1.0, 1.0)
 
 
-def _rollout_fn(env: TaskEnv, noise_holding: bool = False):
-    """jit(key, params, noise) -> one batch of E expert episodes, time-major (see :func:`generate`)."""
-    expert = env.expert
+def _rollout_fn(env: TaskEnv, expert, noise_holding: bool = False):
+    """jit(key, params, noise) -> one batch of E ``expert`` episodes, time-major (see :func:`generate`)."""
     pickers = env.task.num_pickers
 
     @jax.jit
@@ -187,8 +186,9 @@ def generate(env: TaskEnv, params: EnvParams, key, episodes: int, progress=None,
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not (np.isfinite(noise) and 0.0 <= noise <= 1.0):
         raise ValueError(f"noise must be in [0, 1] (a std of the normalised action), got {noise}")
-    rollout = _rollout_fn(env, noise_holding)
-    plan = env.expert.plan
+    expert = env.expert  # built once: its plan goes into the manifest
+    rollout = _rollout_fn(env, expert, noise_holding)
+    plan = expert.plan
     e = env.num_envs
     sigma = jnp.asarray(noise * np.arange(e) / max(e - 1, 1), jnp.float32)
     chunks: list[dict[str, np.ndarray]] = []

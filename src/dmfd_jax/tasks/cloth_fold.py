@@ -156,9 +156,10 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         # policy let go after grasping (experiments/flag_alias_report.py). With a zone, every state within it is
         # labelled flag up, and a particle grasped anywhere in it (the nearest within reach) moves on to GRASP, so
         # the fold starts from wherever the grasp was made.
-        pre_fold = (nxt == APPROACH) | (nxt == DESCEND)
-        in_zone = pre_fold & jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < plan.zone, axis=-1)
+        in_zone = jnp.zeros((e,), bool)
         if plan.zone > 0:
+            pre_fold = (nxt == APPROACH) | (nxt == DESCEND)
+            in_zone = pre_fold & jnp.all(jnp.linalg.norm(grasp - pk, axis=-1) < plan.zone, axis=-1)
             nxt = jnp.where(pre_fold & jnp.all(s.held >= 0, axis=-1), GRASP, nxt)
         # ``grasp_steps``: still steps with the flag up between the descent and the arc's first rise; with one,
         # an imitator that blends the grasp step into its neighbours lifts before its flag is up
@@ -181,9 +182,7 @@ def fold_expert(env, grasp_fn, target_fn, plan: FoldPlan = FoldPlan()) -> Expert
         target = jnp.where((nxt == FOLD)[:, None, None], wp, target)
         move = move_towards(target, pk, cfg)
         move = jnp.where((nxt == RELEASE)[:, None, None], jnp.asarray([0.0, plan.rise, 0.0]), move)
-        hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD) | ((nxt == DESCEND) & (plan.press > 0))
-        if plan.zone > 0:
-            hold = hold | in_zone
+        hold = (nxt == GRASP) | (nxt == FOLD) | (nxt == HOLD) | ((nxt == DESCEND) & (plan.press > 0)) | in_zone
         pick = jnp.broadcast_to(jnp.where(hold, 1.0, -1.0)[:, None, None], (e, p, 1))
         return (es.replace(phase=nxt, k=k + 1, start=start, end=end, steps=steps),
                 jnp.concatenate([move, pick], -1).reshape(e, 4 * p))
