@@ -70,6 +70,19 @@ def test_collect_learn_keeps_a_run_its_limit_stopped_and_every_redone_step(tmp_p
     assert rec["chunk_env_steps_per_s"] == [101.0, 102.0]  # one per step, the last logged
     assert rec["last_chunk_diagnostics"] == {"adv_weight_ess": 2.5}  # the last chunk's, the listed ones only
     assert rec["per_episode_p_hat"] == [[0.1], [0.3]]  # the last evaluation's episodes, for make_table.py
+    assert "machine_lost" not in rec  # its LIMIT stopped it; the wall line is there
+
+
+def test_collect_learn_records_a_run_whose_machine_was_taken_back_only_when_told(tmp_path):
+    mod = load_script("device/collect_learn")
+    _gpu_run(tmp_path, [_ev(10, 0.0, 0.2), _ev(20, 0.1, 0.9)])
+    (tmp_path / "r.wall.txt").unlink()  # gpu_learn.sh writes it at its end, which a lost machine never reaches
+    with pytest.raises(FileNotFoundError):  # an unexplained missing wall line is a broken folder, not a record
+        mod.collect(tmp_path, "r")
+    rec = mod.collect(tmp_path, "r", "lost", lost_commit="def --x 1")
+    assert rec["machine_lost"] is True and rec["wall_s"] is None and rec["commit"] == "def"
+    assert rec["complete"] is False and rec["env_steps"] == 20 and rec["per_seed_final_p_hat"] == [0.1, 0.9]
+    assert rec["command"].startswith("COMMIT=def NAME=r ") and rec["command"].endswith("gpu_learn.sh --x 1")
 
 
 def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):

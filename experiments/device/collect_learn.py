@@ -1,6 +1,7 @@
 """Merge a GPU learning run that gpu_learn.sh brought back into experiments/results/learning_gpu.json.
 
-    python experiments/device/collect_learn.py FILES_AT NAME [NOTE] [--baselines]   # FILES_AT: the run's files folder
+    python experiments/device/collect_learn.py FILES_AT NAME [NOTE] [--baselines] [--lost "COMMIT [ARGS]"]
+    # FILES_AT: the run's files folder
 
 --baselines measures uniform random actions and the expert on the same evaluation protocol (this machine's
 backend; learning_check.baselines), so the record stands beside them as the CPU table's rows do.
@@ -12,7 +13,11 @@ where the run finished (each seed's grasps in its final evaluation). One record 
 (env, obs_mode, algo, env_steps, device), replaced when measured again; the curve is kept in the record.
 
 A run its LIMIT stopped has no final_eval.json: it is recorded at its last evaluation with
-``"complete": false`` and its ``target_env_steps``. A run folder used by several calls logs again the steps
+``"complete": false`` and its ``target_env_steps``. A run whose machine was taken back mid-call has no NAME.wall.txt
+either: ``--lost "COMMIT ARGS"`` records it the same way, with the commit and the extra arguments it was started
+with (as the wall line would have named them), ``wall_s`` null and ``"machine_lost": true``.
+
+A run folder used by several calls logs again the steps
 a call redid (it resumed from an older checkpoint, or started again when the kill came before the first):
 the curve keeps the last evaluation at each step and ``superseded_evals`` the ones redone.
 """
@@ -81,7 +86,7 @@ def _point(c: dict) -> dict:
     return {"env_steps": c["env_steps"], "eval_mean": c["eval_mean"], "eval_seed_means": c.get("eval_seed_means")}
 
 
-def collect(files_at: Path, name: str, note: str = "") -> dict:
+def collect(files_at: Path, name: str, note: str = "", lost_commit: str | None = None) -> dict:
     run = files_at / name
     cfg = json.loads((run / "config.json").read_text())
     curve, superseded = by_step(read_jsonl(str(run / "eval.jsonl")))
@@ -93,7 +98,12 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
             raise ValueError("no final_eval.json and no evaluation in eval.jsonl")
         final = {"env": cfg["env"], "obs_mode": cfg["obs_mode"], "algo": cfg["algo"], "num_seeds": cfg["num_seeds"],
                  "env_steps": curve[-1]["env_steps"], "final_eval": curve[-1]}
-    wall = (files_at / f"{name}.wall.txt").read_text().split()
+    wall_txt = files_at / f"{name}.wall.txt"
+    if wall_txt.exists() or lost_commit is None:
+        wall = wall_txt.read_text().split()
+    else:  # the machine was taken back mid-run: no wall clock; the commit and arguments as the caller ran them
+        commit, *extra_args = lost_commit.split()
+        wall = ["commit", commit, "args", *extra_args]
     fields = dict(zip(wall[0::2], wall[1::2], strict=False))  # "wall_s N commit SHA limit L args ..."
     extra = " ".join(wall[wall.index("args") + 1:]) if "args" in wall else ""
     device = (files_at / "gpu.txt").read_text().strip().splitlines()[0].replace(" ", "_")
@@ -114,7 +124,8 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
            # field (no "expert_plan") predates the zone; a task whose expert has no plan has none
            "demo_expert_zone": float((demo.get("expert_plan") or {}).get("zone", 0.0)),
            "buffer_capacity": cfg.get("buffer_capacity"),
-           "wall_s": float(fields["wall_s"]), "device": device, "commit": fields.get("commit", "unknown"),
+           "wall_s": float(fields["wall_s"]) if "wall_s" in fields else None, "device": device,
+           "commit": fields.get("commit", "unknown"),
            "command": " ".join(x for x in (f"COMMIT={fields.get('commit')} {limit}NAME={name}",
                                            f"ENV={final['env']} OBS={final['obs_mode']}", script_vars(cfg),
                                            f"bash experiments/device/gpu_learn.sh {extra}".strip()) if x),
@@ -145,6 +156,8 @@ def collect(files_at: Path, name: str, note: str = "") -> dict:
         rec["grasps"] = {k: [[e.get(k) for e in seed] for seed in rep["policy"]]
                          for k in ("first_grasp_step", "least_reach_gap_flag_up_m", "last_held_step", "steps_held")}
         rec["grasps"]["summary"] = rep["policy_summary"]
+    if lost_commit is not None and not wall_txt.exists():
+        rec["machine_lost"] = True  # stopped by the device being taken back, not by its LIMIT or its end
     if superseded:
         rec["superseded_evals"] = [_point(c) for c in superseded]
     if note:
@@ -179,11 +192,19 @@ def add_baselines(rec: dict) -> dict:
 
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--baselines"]
+    argv = sys.argv[1:]
+    lost = None
+    if "--lost" in argv:  # a run whose machine was taken back before gpu_learn.sh wrote NAME.wall.txt
+        i = argv.index("--lost")
+        if i + 1 >= len(argv):
+            sys.exit('error: --lost needs "COMMIT [ARGS]", the commit and arguments the run was started with')
+        lost = argv[i + 1]
+        argv = argv[:i] + argv[i + 2:]
+    args = [a for a in argv if a != "--baselines"]
     if len(args) not in (2, 3):
         sys.exit(__doc__)
     try:
-        r = collect(Path(args[0]), args[1], args[2] if len(args) == 3 else "")
+        r = collect(Path(args[0]), args[1], args[2] if len(args) == 3 else "", lost)
     except (OSError, KeyError, ValueError, IndexError) as err:  # a missing or partial run folder
         sys.exit(f"error: {args[0]}/{args[1]} is not a gpu_learn.sh run folder: {err!r}")
     if "--baselines" in sys.argv:
