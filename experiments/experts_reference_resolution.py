@@ -6,7 +6,9 @@ task and resolution is the whole distribution. Usage:
     python experiments/experts_reference_resolution.py [--resolutions 40 120] [--iterations 10 6] [--out PATH]
 
 ``--iterations``: the Jacobi passes per substep to try below the reference grid (0: the task's default,
-sim.defaults.DEFAULT_CLOTH_ITERATIONS); the reference grid runs its own 30.
+sim.defaults.DEFAULT_CLOTH_ITERATIONS); the reference grid runs ``--reference-iterations`` (0: its own 30), to
+see whether its expert still changes with more passes (a Jacobi pass moves a correction one particle, so the
+120 grid needs more passes than the 40 grid for the same convergence).
 """
 
 from __future__ import annotations
@@ -28,13 +30,14 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=["cloth_fold_diag_pinned", "cloth_fold_diag"])
     ap.add_argument("--resolutions", nargs="+", type=int, default=[40, 120])
     ap.add_argument("--iterations", nargs="+", type=int, default=[0])
+    ap.add_argument("--reference-iterations", nargs="+", type=int, default=[0])
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     device = provenance.device_name()
     records = []
     for task in args.tasks:
         for res in args.resolutions:
-            for it in (args.iterations if res < REFERENCE_CLOTH_RESOLUTION else [0]):
+            for it in (args.iterations if res < REFERENCE_CLOTH_RESOLUTION else args.reference_iterations):
                 t0 = time.perf_counter()
                 e, params = env.make(task, num_envs=1, overrides={"object.resolution": res,
                                                                   **({"object.iterations": it} if it else {})})
