@@ -158,25 +158,28 @@ def test_collect_learn_command_names_the_scripts_changed_variables_and_overrides
 
 
 def test_collect_learn_keeps_runs_that_differ_by_encoder_dtype_or_reward_norm_as_two_records(tmp_path, monkeypatch):
-    # --agent.encoder code (or --reward-norm True) on the same task and length is another result, not a
-    # re-measurement of the paper's
+    # --agent.encoder code (or --reward-norm True, or --agent.activation leaky_relu) on the same task and length is
+    # another result, not a re-measurement of the paper's
     mod = load_script("device/collect_learn")
     monkeypatch.setattr(mod, "RESULTS", tmp_path / "learning_gpu.json")
     evals = [_ev(10, 0.0, 0.2)]
     recs = []
-    for i, (agent, rnorm) in enumerate((({"encoder": "paper", "compute_dtype": "float32"}, False),
-                                        ({"encoder": "code", "compute_dtype": "float32"}, False),
-                                        ({"encoder": "code", "compute_dtype": "bfloat16"}, False),
-                                        ({"encoder": "code", "compute_dtype": "bfloat16"}, True))):
+    tanh = {"activation": "tanh"}
+    for i, (agent, rnorm) in enumerate((({"encoder": "paper", "compute_dtype": "float32", **tanh}, False),
+                                        ({"encoder": "code", "compute_dtype": "float32", **tanh}, False),
+                                        ({"encoder": "code", "compute_dtype": "bfloat16", **tanh}, False),
+                                        ({"encoder": "code", "compute_dtype": "bfloat16", **tanh}, True),
+                                        ({"encoder": "code", "compute_dtype": "bfloat16",
+                                          "activation": "leaky_relu"}, True))):
         _gpu_run(tmp_path / str(i), evals)
         cfg_path = tmp_path / str(i) / "r" / "config.json"
         cfg_path.write_text(json.dumps({**json.loads(cfg_path.read_text()), "agent": agent, "reward_norm": rnorm}))
         recs.append(mod.collect(tmp_path / str(i), "r"))
         mod.merge(recs[-1])
-    assert [(r["encoder"], r["compute_dtype"], r["reward_norm"]) for r in recs] == [
-        ("paper", "float32", False), ("code", "float32", False), ("code", "bfloat16", False),
-        ("code", "bfloat16", True)]
-    assert len(json.loads((tmp_path / "learning_gpu.json").read_text())) == 4
+    assert [(r["encoder"], r["compute_dtype"], r["reward_norm"], r["activation"]) for r in recs] == [
+        ("paper", "float32", False, "tanh"), ("code", "float32", False, "tanh"), ("code", "bfloat16", False, "tanh"),
+        ("code", "bfloat16", True, "tanh"), ("code", "bfloat16", True, "leaky_relu")]
+    assert len(json.loads((tmp_path / "learning_gpu.json").read_text())) == 5
     mod.merge({**recs[1], "mean": 0.9})  # the same run measured again replaces its record only
     rows = json.loads((tmp_path / "learning_gpu.json").read_text())
-    assert len(rows) == 4 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.1, 0.9]
+    assert len(rows) == 5 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.1, 0.1, 0.9]

@@ -161,13 +161,18 @@ def test_table_keeps_a_gpu_run_with_another_encoder_or_reward_scale_as_its_own_s
     hold = {**rnorm, "demo_noise_holding": True, "env_steps": 30000, "per_episode_p_hat": [[0.7, 0.7]]}
     # demos of the expert with a flag zone: another setting (a zone of 0, the field's backfill, is none)
     zone = {**rnorm, "demo_expert_zone": 0.03, "env_steps": 20000, "per_episode_p_hat": [[0.6, 0.6]]}
-    (tmp_path / "learning.json").write_text(json.dumps([run, code, bf16, {**rnorm, "demo_expert_zone": 0.0}, hold,
-                                                        zone]))
+    # the public code's LeakyReLU heads on the paper's budget: another setting (tanh, the backfill, is the budget's)
+    leaky = {**code, "budget": "paper", "activation": "leaky_relu", "env_steps": 10000,
+             "per_episode_p_hat": [[0.4, 0.4]]}
+    (tmp_path / "learning.json").write_text(json.dumps([run, {**code, "activation": "tanh"}, bf16,
+                                                        {**rnorm, "demo_expert_zone": 0.0}, hold, zone, leaky]))
     rows = table.table_rows(table.load_records([str(tmp_path / "learning.json")]))
     assert "left out" not in capsys.readouterr().err
     assert [(r.setting, r.env_steps, r.ours["mean"]) for r in rows] == [
         ("Cloth Fold Diagonal Unpinned, image", 50000, pytest.approx(0.9)),
         ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code]", 60000, pytest.approx(0.6)),
+        ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code, agent.activation=leaky_relu]", 10000,
+         pytest.approx(0.4)),
         ("Cloth Fold Diagonal Unpinned, image [agent.encoder=code, agent.compute_dtype=bfloat16]", 60000,
          pytest.approx(0.5)),
         ("Cloth Fold Diagonal Unpinned, image [reward_norm=True]", 40000, pytest.approx(0.8)),

@@ -134,6 +134,8 @@ def collect(files_at: Path, name: str, note: str = "", lost_commit: str | None =
            # the network choices a run may change from the budget's (--agent.encoder code: the public code's
            # encoder; --agent.compute-dtype bfloat16): records of two such runs are two rows, not one replaced
            "encoder": agent.get("encoder"), "compute_dtype": agent.get("compute_dtype"),
+           # --agent.activation leaky_relu: the public code's dense heads (the paper budget's are tanh)
+           "activation": agent.get("activation"),
            # --reward-norm True (the CPU budget's knob on the paper's budget): another setting, another row
            "reward_norm": bool(cfg.get("reward_norm", False)),
            "curve": [_point(c) for c in curve]}
@@ -167,8 +169,8 @@ def collect(files_at: Path, name: str, note: str = "", lost_commit: str | None =
 
 # a run on an overridden task (another grid) or with another encoder / dtype / reward scale / demo noise is its own
 # record, not a replacement of the default one's
-KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "reward_norm", "demo_noise_holding",
-       "demo_expert_zone", "env_steps", "device")
+KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "activation", "reward_norm",
+       "demo_noise_holding", "demo_expert_zone", "env_steps", "device")
 
 
 def merge(rec: dict) -> None:

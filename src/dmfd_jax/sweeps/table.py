@@ -275,14 +275,16 @@ RESULTS_FILE = "results.json"  # what dmfd_jax.sweeps.sweep writes into its outp
 def _run_variant(r: dict) -> tuple[str, ...]:
     """What sets a learning results record's run apart from the spec's task and the budget's network: its env
     overrides, then the agent choices a GPU run may change (collect_learn.py records them), e.g.
-    ``("agent.encoder=code",)``, and a paper-budget run's reward normalisation, holding-only demo noise and its demo
-    expert's flag zone. A run
+    ``("agent.encoder=code",)``, and a paper-budget run's head activation, reward normalisation, holding-only demo
+    noise and its demo expert's flag zone. A run
     with the public code's encoder is another setting of Table I, not a longer run of the paper's."""
     agent = []
     if r.get("obs_mode") == "image" and r.get("encoder", "paper") != "paper":
         agent.append(f"agent.encoder={r['encoder']}")
     if r.get("compute_dtype", "float32") != "float32":
         agent.append(f"agent.compute_dtype={r['compute_dtype']}")
+    if r.get("budget") == "paper" and r.get("activation", "tanh") != "tanh":  # the public code's heads
+        agent.append(f"agent.activation={r['activation']}")
     if r.get("budget") == "paper" and r.get("reward_norm"):  # the CPU budget's knob: the paper's budget has none
         agent.append("reward_norm=True")
     if r.get("budget") == "paper" and r.get("demo_noise_holding"):  # DART noise on the holding moves only
