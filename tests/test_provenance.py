@@ -183,3 +183,26 @@ def test_collect_learn_keeps_runs_that_differ_by_encoder_dtype_or_reward_norm_as
     mod.merge({**recs[1], "mean": 0.9})  # the same run measured again replaces its record only
     rows = json.loads((tmp_path / "learning_gpu.json").read_text())
     assert len(rows) == 5 and sorted(r["mean"] for r in rows) == [0.1, 0.1, 0.1, 0.1, 0.9]
+
+
+def test_reference_convergence_pairs_folds_of_one_grid_only(tmp_path):
+    # two study files, each with its reference fold at 120 (30 and 60 passes) and one at another grid; the
+    # distances are the corners' Euclidean ones, and the grid-40 reference has no partner
+    mod = load_script("reference_convergence")
+    ref = {"reference": True, "measure": "fold", "solver": "pbd", "substeps": 4, "self_collision": True,
+           "resolution": 120, "commit": "c"}
+    a = [{**ref, "iterations": 30, "corners": [[0, 0, 0], [1, 0, 0]]},
+         {**ref, "resolution": 40, "iterations": 10, "corners": [[5, 5, 5], [5, 5, 5]]},
+         {"reference": False, "measure": "fold", "resolution": 40, "mean_corner_error_m": 0.01}]
+    b = [{**ref, "iterations": 60, "corners": [[0, 3, 4], [1, 0, 0]]}]
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    rows = mod.pairs(mod.reference_folds([str(tmp_path / "a.json"), str(tmp_path / "b.json")]))
+    assert len(rows) == 1
+    r = rows[0]
+    assert (r["resolution"], r["iterations_a"], r["iterations_b"]) == (120, 30, 60)
+    assert r["corner_distances_m"] == [5.0, 0.0]
+    assert r["mean_corner_distance_m"] == 2.5 and r["max_corner_distance_m"] == 5.0
+    with pytest.raises(ValueError, match="JSON list"):
+        (tmp_path / "c.json").write_text("{}")
+        mod.reference_folds([str(tmp_path / "c.json")])
