@@ -39,6 +39,13 @@ RUN=/tmp/runs/$NAME
 if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
 fi
+# Start-state banks carried from the workstation (.devbank/<env>-<hash>-<size>.npz and .json, git-ignored; see
+# tasks/bank.py): a fresh machine otherwise spends a minute or more of device time settling the cloth at B = 1
+# before the demos; the bank's manifest names its spec hash, so a bank of another spec is regenerated, not used.
+# With it the GPU run starts from the very state the CPU runs start from.
+if [[ -d .devbank ]]; then
+  mkdir -p "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}" && cp -n .devbank/* "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}/"
+fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
 DEMO_SET=/tmp/demos/${ENV}_${OBS}_${DEMOS}_noise${NOISE}${HOLD_NAME}${SET:+_${SET// /_}}  # what the set is, in its name
