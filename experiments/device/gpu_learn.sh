@@ -40,7 +40,7 @@ if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
 fi
 # Start-state banks carried from the workstation (.devbank/<env>-<hash>-<size>.npz and .json, git-ignored; see
-# tasks/bank.py): a fresh machine otherwise spends a minute or more of device time settling the cloth at B = 1
+# tasks/bank.py): a fresh machine otherwise spends device time settling the cloth at B = 1 (launch-bound)
 # before the demos; the bank's manifest names its spec hash, so a bank of another spec is regenerated, not used.
 # With it the GPU run starts from the very state the CPU runs start from.
 if [[ -d .devbank ]]; then
