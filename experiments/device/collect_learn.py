@@ -198,7 +198,7 @@ if __name__ == "__main__":
     lost = None
     if "--lost" in argv:  # a run whose machine was taken back before gpu_learn.sh wrote NAME.wall.txt
         i = argv.index("--lost")
-        if i + 1 >= len(argv):
+        if i + 1 >= len(argv) or not argv[i + 1].split() or argv[i + 1].startswith("--"):
             sys.exit('error: --lost needs "COMMIT [ARGS]", the commit and arguments the run was started with')
         lost = argv[i + 1]
         argv = argv[:i] + argv[i + 2:]
