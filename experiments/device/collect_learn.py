@@ -9,8 +9,9 @@ backend; learning_check.baselines), so the record stands beside them as the CPU 
 Reads NAME/final_eval.json, NAME/config.json and NAME/eval.jsonl (the learning curve), NAME.wall.txt
 (the last call's wall clock, commit, limit, extra arguments), gpu.txt (the card), NAME.demos.json (the
 demo set's manifest), NAME/train.jsonl, or else NAME/train.csv (each chunk's speed), and NAME/grasp_report.json
-where the run finished (each seed's grasps in its final evaluation). One record per
-(env, obs_mode, algo, env_steps, device), replaced when measured again; the curve is kept in the record.
+where the run finished (each seed's grasps in its final evaluation). One record per KEY (the task, its
+overrides, the network and demo choices, env_steps and the card), replaced when measured again; the curve is kept
+in the record.
 
 A run its LIMIT stopped has no final_eval.json: it is recorded at its last evaluation with
 ``"complete": false`` and its ``target_env_steps``. A run whose machine was taken back mid-call has no NAME.wall.txt

@@ -42,7 +42,9 @@ fi
 # Start-state banks carried from the workstation (.devbank/<env>-<hash>-<size>.npz and .json, git-ignored; see
 # tasks/bank.py): a fresh machine otherwise spends device time settling the cloth at B = 1 (launch-bound)
 # before the demos; the bank's manifest names its spec hash, so a bank of another spec is regenerated, not used.
-# With it the GPU run starts from the very state the CPU runs start from.
+# With it the GPU run starts from the very state the CPU runs start from. Before the call (any make train or
+# make experts run on the workstation has cached them):
+#   mkdir -p .devbank && cp ~/.cache/dmfd_jax/banks/cloth_fold_diag* .devbank/   # then carry ".devbank"
 if [[ -d .devbank ]]; then
   mkdir -p "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}" && cp -n .devbank/* "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}/"
 fi
