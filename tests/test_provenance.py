@@ -79,7 +79,7 @@ def test_collect_learn_records_a_run_whose_machine_was_taken_back_only_when_told
     (tmp_path / "r.wall.txt").unlink()  # gpu_learn.sh writes it at its end, which a lost machine never reaches
     with pytest.raises(FileNotFoundError):  # an unexplained missing wall line is a broken folder, not a record
         mod.collect(tmp_path, "r")
-    rec = mod.collect(tmp_path, "r", "lost", lost_commit="def --x 1")
+    rec = mod.collect(tmp_path, "r", "lost", lost_run="def --x 1")
     assert rec["machine_lost"] is True and rec["wall_s"] is None and rec["commit"] == "def"
     assert rec["complete"] is False and rec["env_steps"] == 20 and rec["per_seed_final_p_hat"] == [0.1, 0.9]
     assert rec["command"].startswith("COMMIT=def NAME=r ") and rec["command"].endswith("gpu_learn.sh --x 1")
