@@ -100,11 +100,12 @@ def collect(files_at: Path, name: str, note: str = "", lost_run: str | None = No
         final = {"env": cfg["env"], "obs_mode": cfg["obs_mode"], "algo": cfg["algo"], "num_seeds": cfg["num_seeds"],
                  "env_steps": curve[-1]["env_steps"], "final_eval": curve[-1]}
     wall_txt = files_at / f"{name}.wall.txt"
-    if wall_txt.exists() or lost_run is None:
-        wall = wall_txt.read_text().split()
-    else:  # the machine was taken back mid-run: no wall clock; lost_run is "COMMIT ARGS", as the caller ran it
+    lost = lost_run is not None and not wall_txt.exists()  # the machine was taken back before the wall line
+    if lost:  # no wall clock; lost_run is "COMMIT ARGS", as the caller ran it
         commit, *extra_args = lost_run.split()
         wall = ["commit", commit, "args", *extra_args]
+    else:
+        wall = wall_txt.read_text().split()
     fields = dict(zip(wall[0::2], wall[1::2], strict=False))  # "wall_s N commit SHA limit L args ..."
     extra = " ".join(wall[wall.index("args") + 1:]) if "args" in wall else ""
     device = (files_at / "gpu.txt").read_text().strip().splitlines()[0].replace(" ", "_")
@@ -159,7 +160,7 @@ def collect(files_at: Path, name: str, note: str = "", lost_run: str | None = No
         rec["grasps"] = {k: [[e.get(k) for e in seed] for seed in rep["policy"]]
                          for k in ("first_grasp_step", "least_reach_gap_flag_up_m", "last_held_step", "steps_held")}
         rec["grasps"]["summary"] = rep["policy_summary"]
-    if lost_run is not None and not wall_txt.exists():
+    if lost:
         rec["machine_lost"] = True  # stopped by the device being taken back, not by its LIMIT or its end
     if superseded:
         rec["superseded_evals"] = [_point(c) for c in superseded]

@@ -46,7 +46,8 @@ fi
 # make experts run on the workstation has cached them):
 #   mkdir -p .devbank && cp ~/.cache/dmfd_jax/banks/cloth_fold_diag* .devbank/   # then carry ".devbank"
 if [[ -d .devbank ]]; then
-  mkdir -p "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}" && cp -n .devbank/* "${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}/"
+  BANKS=${DMFD_CACHE:-$HOME/.cache/dmfd_jax/banks}  # tasks/bank.cache_dir's rule, without importing jax for it
+  mkdir -p "$BANKS" && cp -n .devbank/* "$BANKS/"
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$(date +%s)
