@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from helpers import load_script
@@ -83,6 +86,17 @@ def test_collect_learn_records_a_run_whose_machine_was_taken_back_only_when_told
     assert rec["machine_lost"] is True and rec["wall_s"] is None and rec["commit"] == "def"
     assert rec["complete"] is False and rec["env_steps"] == 20 and rec["per_seed_final_p_hat"] == [0.1, 0.9]
     assert rec["command"].startswith("COMMIT=def NAME=r ") and rec["command"].endswith("gpu_learn.sh --x 1")
+
+
+@pytest.mark.parametrize("lost", [[], [""], ["--baselines"]])
+def test_collect_learn_cli_refuses_lost_without_a_commit(tmp_path, lost):
+    # --lost must name the commit the run was started at: nothing, an empty string or the next flag is a
+    # one-line error before any folder is read
+    script = Path(__file__).resolve().parents[1] / "experiments" / "device" / "collect_learn.py"
+    out = subprocess.run([sys.executable, str(script), str(tmp_path), "r", "--lost", *lost],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 1 and out.stderr.strip() == (
+        'error: --lost needs "COMMIT [ARGS]", the commit and arguments the run was started with')
 
 
 def test_collect_learn_reads_a_complete_run_and_refuses_an_empty_one(tmp_path):
