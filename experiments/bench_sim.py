@@ -94,6 +94,15 @@ def block_variants(backend: str, task: str, values: list[int] | None) -> list:
     return values if backend == "warp" and task != "rope" and values else [None]
 
 
+def substep_variant(text: str) -> tuple[int, bool]:
+    """``N`` or ``N:shared`` (--substep-blocks): threads per env of the fused kernel, and whether it holds
+    the positions in shared memory."""
+    block, _, kind = text.partition(":")
+    if kind not in ("", "shared") or not block.isdigit() or (kind and int(block) == 0):
+        raise argparse.ArgumentTypeError(f"expected N or N:shared with N > 0 for shared, got {text!r}")
+    return int(block), kind == "shared"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=["rope", "cloth", "cloth_reference"],
@@ -106,9 +115,10 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=DEFAULT_CLOTH_RESOLUTION)
     ap.add_argument("--grid-blocks", nargs="+", type=int, default=None,
                     help="cloth, warp: time each SimConfig.grid_block side by side (e.g. 0 256; default: the config's)")
-    ap.add_argument("--substep-blocks", nargs="+", type=int, default=None,
-                    help="cloth, warp: time each SimConfig.substep_block (the fused substep kernel; e.g. 0 128 256) "
-                         "side by side, crossed with --grid-blocks (default: the config's)")
+    ap.add_argument("--substep-blocks", nargs="+", type=substep_variant, default=None,
+                    help="cloth, warp: time each SimConfig.substep_block (the fused substep kernel; e.g. 0 128 256; "
+                         "N:shared for its shared-memory version, SimConfig.substep_shared) side by side, crossed "
+                         "with --grid-blocks (default: the config's)")
     ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=str, default=None)
@@ -137,18 +147,19 @@ def main(argv=None) -> int:
                 if grid_block is not None:
                     cfg = dataclasses.replace(cfg, grid_block=grid_block)
                 if substep_block is not None:
-                    cfg = dataclasses.replace(cfg, substep_block=substep_block)
+                    cfg = dataclasses.replace(cfg, substep_block=substep_block[0], substep_shared=substep_block[1])
                 rate = time_steps(model, state, action, cfg, backend, min_time, args.repeats)
                 rec = {"device": dev, "task": "rope" if task == "rope" else "cloth",
                        "resolution": res, "batch": batch, "backend": backend,
                        "env_steps_per_s": round(rate, 2),
                        "substeps": cfg.substeps, "iterations": cfg.iterations,
                        "self_collision": cfg.self_collision, "grid_block": cfg.grid_block,
-                       "substep_block": cfg.substep_block,
+                       "substep_block": cfg.substep_block, "substep_shared": cfg.substep_shared,
                        "graph_mode": os.environ.get("DMFD_WARP_GRAPH_MODE", "default"),
                        "jax": jax.__version__, "commit": commit(), "command": command(argv)}
                 records.append(rec)
-                label = "/".join([backend] + [str(v) for v in (grid_block, substep_block) if v is not None])
+                sub = None if substep_block is None else f"{substep_block[0]}{'s' if substep_block[1] else ''}"
+                label = "/".join([backend] + [str(v) for v in (grid_block, sub) if v is not None])
                 print(f"{task:16s} {res:5d} {batch:6d} {label:>7s} {rate:14.1f}", flush=True)
                 out.write_text(json.dumps(records, indent=1) + "\n")  # after each record: a cut-off run keeps its rows
     print(f"wrote {out}")

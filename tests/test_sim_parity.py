@@ -180,9 +180,10 @@ def test_grid_and_brute_force_search_agree_on_gpu():
     np.testing.assert_array_equal(out[1], out[2])
 
 
-def _fused_vs_passes(device=None, blocks=(64,), iterations=8):
+def _fused_vs_passes(device=None, blocks=(64,), iterations=8, shared=False):
     """The cloth scene of the parity test (contacts, a grasp, self-collision) through the per-pass
-    kernels and through the fused substep kernel: trajectories [T, E, N, 3] of both."""
+    kernels and through the fused substep kernel (``shared``: its shared-memory version): trajectories
+    [T, E, N, 3] of both."""
     import jax
 
     cfg = dataclasses.replace(scenes.TEST_CLOTH, steps_per_action=3, iterations=iterations)
@@ -192,22 +193,28 @@ def _fused_vs_passes(device=None, blocks=(64,), iterations=8):
     acts = jnp.asarray(scenes.actions(3, 2, 1, (0.2, 0.5, 0.1, 1.0)))
     if device is not None:
         model, state, acts = jax.device_put((model, state, acts), device)
-    runs = [np.asarray(sim.rollout(model, state, acts, dataclasses.replace(cfg, substep_block=b), "warp")[1])
+    runs = [np.asarray(sim.rollout(model, state, acts, dataclasses.replace(cfg, substep_block=b,
+                                                                            substep_shared=shared and b > 0),
+                                   "warp")[1])
             for b in (0, *blocks)]
     return runs[0], runs[1:]
 
 
+@pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("iterations", [8, 7])
-def test_fused_substeps_match_the_per_pass_kernels_on_cpu(monkeypatch, iterations):
+def test_fused_substeps_match_the_per_pass_kernels_on_cpu(monkeypatch, iterations, shared):
     # same funcs in the same order per particle: bitwise equal, with an even and an odd pass count (the
-    # last pass lands in q or in its ping-pong partner)
-    from dmfd_jax.sim import warp_ops
+    # last pass lands in q or in its ping-pong partner), positions in global or in shared memory. Two
+    # envs on a multi-core CPU also check that tile kernels are not run from parallel threads (Warp's
+    # CPU tile arena is process-wide: that crashed at 5+ passes, warp_bridge.over_env_slices)
+    from dmfd_jax.sim import kernels, warp_ops
 
     calls = []
     launch = warp_ops.launch_substeps
-    monkeypatch.setattr(warp_ops, "launch_substeps", lambda *a: calls.append(a[-1]) or launch(*a))
-    passes, (fused,) = _fused_vs_passes(iterations=iterations)
-    assert calls and set(calls) == {64}, "the fused kernel did not run"
+    monkeypatch.setattr(warp_ops, "launch_substeps", lambda *a: calls.append(a[-2:]) or launch(*a))
+    passes, (fused,) = _fused_vs_passes(iterations=iterations, shared=shared)
+    want = kernels.substeps_shared_kernel(passes.shape[2]) if shared else kernels.substeps_block_kernel
+    assert calls and {c[0] for c in calls} == {64} and all(c[1] is want for c in calls), "the fused kernel did not run"
     np.testing.assert_array_equal(fused, passes)
     assert np.max(np.abs(passes[-1] - passes[0])) > 1e-2, "the scene should move"
 
@@ -217,6 +224,18 @@ def test_fused_substeps_reject_xpbd():
         sim.SimConfig(solver="xpbd", substep_block=64)
     with pytest.raises(ValueError, match="substep_block must be in 0..1024"):
         sim.SimConfig(substep_block=-1)
+    with pytest.raises(ValueError, match="substep_shared runs in the fused substep kernel"):
+        sim.SimConfig(substep_shared=True)
+
+
+def test_shared_substeps_refuse_a_grid_too_large_for_shared_memory():
+    # 120 x 120 particles need 3 x 12 x 14,400 bytes, more than a block's shared memory: a clear error,
+    # before any launch
+    from dmfd_jax.sim import warp_ops
+
+    warp_ops.check_shared_fits(40 * 40)
+    with pytest.raises(ValueError, match="substep_shared needs 518400 bytes"):
+        warp_ops.check_shared_fits(120 * 120)
 
 
 @pytest.mark.gpu
@@ -225,6 +244,7 @@ def test_fused_substeps_match_the_per_pass_kernels_on_gpu():
     import jax
 
     gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
-    passes, fused = _fused_vs_passes(gpu, blocks=(256, 96, 32))
-    for f in fused:
-        np.testing.assert_array_equal(f, passes)
+    for shared in (False, True):
+        passes, fused = _fused_vs_passes(gpu, blocks=(256, 96, 32), shared=shared)
+        for f in fused:
+            np.testing.assert_array_equal(f, passes)

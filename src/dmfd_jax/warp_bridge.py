@@ -87,9 +87,12 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(threads, thread_name_prefix="dmfd-warp-cpu")
 
 
-def over_env_slices(body: Callable, arrays: Sequence[wp.array]) -> None:
+def over_env_slices(body: Callable, arrays: Sequence[wp.array], parallel: bool = True) -> None:
     """Run ``body(*arrays)`` (Warp launches over arrays whose leading axis is the env) on the CPU as
-    contiguous env slices in parallel threads; on a GPU, or with one thread, as one call.
+    contiguous env slices in parallel threads; on a GPU, with one thread, or with ``parallel`` False, as
+    one call. ``parallel`` must be False where ``body`` launches tile kernels: on x86-64 Warp keeps the
+    CPU's "shared memory" arena behind one process-wide pointer (warp/native/tile.h, not thread-local),
+    so two tile kernels running at once on two threads use each other's stack and crash.
 
     Why: Warp runs a CPU kernel on a single thread, and the environments never read each other's rows,
     so slices of the batch are independent programs. ctypes releases the GIL while a compiled kernel
@@ -98,7 +101,7 @@ def over_env_slices(body: Callable, arrays: Sequence[wp.array]) -> None:
     the kernel modules, which Warp does not guard against concurrent first use.
     """
     envs = arrays[0].shape[0]
-    threads = min(cpu_threads(), envs) if arrays[0].device.is_cpu else 1
+    threads = min(cpu_threads(), envs) if arrays[0].device.is_cpu and parallel else 1
     if threads <= 1 or not getattr(body, "_dmfd_loaded", False):
         body(*arrays)
         body._dmfd_loaded = True

@@ -11,6 +11,9 @@ not depend on thread scheduling.
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 import warp as wp
 
 EPS = wp.constant(1e-9)
@@ -391,16 +394,17 @@ def predict_particle(
     gdt: float,
     damp: float,
     dt: float,
-    x0: wp.array2d(dtype=wp.vec3),
-    q: wp.array2d(dtype=wp.vec3),
+    x0: Any,
+    q: Any,
     e: int,
+    ep: int,
     i: int,
 ):
-    x = q[e, i]
-    x0[e, i] = x
+    x = q[ep, i]
+    x0[ep, i] = x
     if eff_w(inv_mass, held, e, i) > 0.0:
         v = (qd[e, i] + wp.vec3(0.0, -gdt, 0.0)) * damp
-        q[e, i] = x + v * dt
+        q[ep, i] = x + v * dt
 
 
 @wp.kernel
@@ -416,7 +420,7 @@ def predict_kernel(
 ):
     """x0 <- q; q <- q + v dt with v = (qd + g dt) * damp for free particles (in place)."""
     e, i = wp.tid()
-    predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
+    predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, e, i)
 
 
 @wp.func
@@ -490,14 +494,15 @@ def in_grid(r: int, c: int, nx: int, ny: int):
 def self_collision(
     acc: wp.vec3,
     cnt: float,
-    x: wp.array2d(dtype=wp.vec3),
-    x0: wp.array2d(dtype=wp.vec3),
+    x: Any,
+    x0: Any,
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
     cand: wp.array3d(dtype=wp.int32),
     self_radius: wp.array(dtype=float),
     self_friction: float,
     e: int,
+    ep: int,
     i: int,
     xi: wp.vec3,
     wi: float,
@@ -510,7 +515,7 @@ def self_collision(
         if j < 0:
             break  # the list is -1 padded at its end: most particles read one entry
         wj = eff_w(inv_mass, held, e, j)
-        d = xi - x[e, j]
+        d = xi - x[ep, j]
         length = wp.length(d)
         wsum = wi + wj
         if length < rs and length > EPS and wsum > 0.0:
@@ -519,7 +524,7 @@ def self_collision(
             # particle friction (FleX particleFriction): cancel the pair's relative tangential
             # motion over the substep, up to friction x penetration, so folds do not slide open
             n = d / length
-            rel = (xi - x0[e, i]) - (x[e, j] - x0[e, j])
+            rel = (xi - x0[ep, i]) - (x[ep, j] - x0[ep, j])
             rel_t = rel - n * wp.dot(rel, n)
             lt = wp.length(rel_t)
             if lt > EPS:
@@ -535,8 +540,8 @@ def self_collision(
 
 @wp.func
 def solve_particle(
-    x: wp.array2d(dtype=wp.vec3),
-    x0: wp.array2d(dtype=wp.vec3),
+    x: Any,
+    x0: Any,
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
     rest: wp.array2d(dtype=float),
@@ -554,11 +559,13 @@ def solve_particle(
     picker_q: wp.array2d(dtype=wp.vec3),
     picker_radius: wp.array(dtype=float),
     e: int,
+    ep: int,
     i: int,
 ):
     """One Jacobi pass: stencil distance constraints and self-collision, averaged (FleX local
-    relaxation), then contact projection."""
-    xi = x[e, i]
+    relaxation), then contact projection. x and x0 are read at row ``ep``: the env's row e of the
+    global arrays, or row 0 of the shared-memory tiles of substeps_shared_kernel."""
+    xi = x[ep, i]
     wi = eff_w(inv_mass, held, e, i)
     if wi <= 0.0:
         return xi
@@ -576,7 +583,7 @@ def solve_particle(
         if rj >= 0 and rj < ny and cj >= 0 and cj < nx and stiff > 0.0:
             j = rj * nx + cj
             wj = eff_w(inv_mass, held, e, j)
-            d = xi - x[e, j]
+            d = xi - x[ep, j]
             length = wp.length(d)
             wsum = wi + wj
             if wsum > 0.0 and length > EPS:
@@ -584,11 +591,12 @@ def solve_particle(
                 acc = acc + d * s
                 cnt = cnt + 1.0
     if use_self != 0:
-        acc, cnt = self_collision(acc, cnt, x, x0, inv_mass, held, cand, self_radius, self_friction, e, i, xi, wi)
+        acc, cnt = self_collision(acc, cnt, x, x0, inv_mass, held, cand, self_radius, self_friction, e, ep, i, xi,
+                                  wi)
     p = xi
     if cnt > 0.0:
         p = xi + acc * (relaxation / wp.max(cnt, 1.0))
-    p = project_contacts(p, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
+    p = project_contacts(p, x0[ep, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
     return p
 
 
@@ -619,7 +627,7 @@ def solve_kernel(
     e, i = wp.tid()
     x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
                                  nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
-                                 e, i)
+                                 e, e, i)
 
 
 # --- XPBD (SimConfig.solver = "xpbd") -------------------------------------------------------
@@ -721,7 +729,7 @@ def xpbd_self_and_contacts(
     q = p
     if use_self != 0:
         acc_s, cnt_s = self_collision(wp.vec3(0.0, 0.0, 0.0), 0.0, x, x0, inv_mass, held, cand, self_radius,
-                                      self_friction, e, i, xi, wi)
+                                      self_friction, e, e, i, xi, wi)
         if cnt_s > 0.0:
             q = q + acc_s * (relaxation / wp.max(cnt_s, 1.0))
     return project_contacts(q, x0[e, i], e, contact_radius[e], box_center, box_half, picker_q, picker_radius[e])
@@ -963,8 +971,8 @@ def step_sleep_kernel(
 
 @wp.func
 def finalize_particle(
-    x0: wp.array2d(dtype=wp.vec3),
-    xf: wp.array2d(dtype=wp.vec3),
+    x0: Any,
+    xf: Any,
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
     contact_radius: wp.array(dtype=float),
@@ -976,17 +984,18 @@ def finalize_particle(
     friction: float,
     sleep_speed: float,
     max_speed: float,
-    q: wp.array2d(dtype=wp.vec3),
+    q: Any,
     qd: wp.array2d(dtype=wp.vec3),
     e: int,
+    ep: int,
     i: int,
 ):
-    start = x0[e, i]
+    start = x0[ep, i]
     if eff_w(inv_mass, held, e, i) <= 0.0:
-        q[e, i] = start
+        q[ep, i] = start
         qd[e, i] = wp.vec3(0.0, 0.0, 0.0)
         return
-    x = xf[e, i]
+    x = xf[ep, i]
     r = contact_radius[e]
     # contact_normal
     normal = wp.vec3(0.0, 1.0, 0.0)
@@ -1024,7 +1033,7 @@ def finalize_particle(
         speed = 0.0
     if speed > max_speed:
         v = v * (max_speed / wp.max(speed, EPS))
-    q[e, i] = x
+    q[ep, i] = x
     qd[e, i] = v
 
 
@@ -1050,7 +1059,7 @@ def finalize_kernel(
     predicted approach speed), v = dx / dt, sleep threshold, speed clamp. In place on q, qd."""
     e, i = wp.tid()
     finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
-                      sleep_speed, max_speed, q, qd, e, i)
+                      sleep_speed, max_speed, q, qd, e, e, i)
 
 
 # --- all substeps of one simulator step in one launch (SimConfig.substep_block; warp_ops) -----------
@@ -1111,7 +1120,7 @@ def substeps_block_kernel(
     n = q.shape[1]
     for _s in range(substeps):
         for i in range(lane, n, width):
-            predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
+            predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, e, i)
         block_barrier(lane)
         for it in range(iterations):
             # Jacobi ping-pong: even passes read q and write xa, odd passes the other way round
@@ -1120,10 +1129,94 @@ def substeps_block_kernel(
             for i in range(lane, n, width):
                 dst[e, i] = solve_particle(src, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
                                            self_friction, nx, ny, relaxation, contact_radius, box_center, box_half,
-                                           picker_q, picker_radius, e, i)
+                                           picker_q, picker_radius, e, e, i)
             block_barrier(lane)
         # finalize reads and writes only particle i: no barrier before the next substep's predict
         xf = wp.where(iterations % 2 == 0, q, xa)  # where the last pass landed
         for i in range(lane, n, width):
             finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
-                              sleep_speed, max_speed, q, qd, e, i)
+                              sleep_speed, max_speed, q, qd, e, e, i)
+
+
+# --- the fused substeps with the env's positions in shared memory (SimConfig.substep_shared) ------
+# The same loop as substeps_block_kernel, but q, its ping-pong partner and the substep start live
+# in one block's shared memory for the whole simulator step: a pass's ~20 neighbour reads per particle
+# come from shared memory instead of L2 / global memory, and q goes back to global memory once per
+# simulator step. Tile shapes are compile-time constants in Warp, so one kernel is built per particle
+# count. 3 x 12 bytes per particle: the 40 x 40 default grid takes 57.6 KB (a Hopper block may have
+# up to 227 KB), the 120 x 120 reference grid does not fit (warp_ops checks before launching). Same
+# funcs in the same order on the same values: bitwise the per-pass path's result.
+
+
+@functools.cache
+def substeps_shared_kernel(n: int):
+    """The shared-memory fused substep kernel for clothes of ``n`` particles (same arguments as
+    substeps_block_kernel; x0 and xa are unused, their shared tiles stand in for them)."""
+
+    @wp.kernel(module="unique")
+    def substeps_shared(
+        inv_mass: wp.array2d(dtype=float),
+        held: wp.array2d(dtype=wp.int32),
+        rest: wp.array2d(dtype=float),
+        stiffness: wp.array2d(dtype=float),
+        cand: wp.array3d(dtype=wp.int32),
+        self_radius: wp.array(dtype=float),
+        use_self: int,
+        self_friction: float,
+        nx: int,
+        ny: int,
+        relaxation: float,
+        contact_radius: wp.array(dtype=float),
+        box_center: wp.array2d(dtype=wp.vec3),
+        box_half: wp.array2d(dtype=wp.vec3),
+        picker_q: wp.array2d(dtype=wp.vec3),
+        picker_radius: wp.array(dtype=float),
+        gdt: float,
+        damp: float,
+        dt: float,
+        friction: float,
+        sleep_speed: float,
+        max_speed: float,
+        substeps: int,
+        iterations: int,
+        q: wp.array2d(dtype=wp.vec3),
+        qd: wp.array2d(dtype=wp.vec3),
+        x0: wp.array2d(dtype=wp.vec3),
+        xa: wp.array2d(dtype=wp.vec3),
+    ):
+        e, lane = wp.tid()
+        width = wp.block_dim()
+        qs = wp.tile_load(q, shape=(1, n), offset=(e, 0), storage="shared")
+        xs = wp.tile_zeros(shape=(1, n), dtype=wp.vec3, storage="shared")
+        x0s = wp.tile_zeros(shape=(1, n), dtype=wp.vec3, storage="shared")
+        block_barrier(lane)
+        for _s in range(substeps):
+            for i in range(lane, n, width):
+                predict_particle(inv_mass, held, qd, gdt, damp, dt, x0s, qs, e, 0, i)
+            block_barrier(lane)
+            for it in range(iterations):
+                # Jacobi ping-pong between the two tiles: even passes read qs and write xs
+                if it % 2 == 0:
+                    for i in range(lane, n, width):
+                        xs[0, i] = solve_particle(qs, x0s, inv_mass, held, rest, stiffness, cand, self_radius,
+                                                  use_self, self_friction, nx, ny, relaxation, contact_radius,
+                                                  box_center, box_half, picker_q, picker_radius, e, 0, i)
+                else:
+                    for i in range(lane, n, width):
+                        qs[0, i] = solve_particle(xs, x0s, inv_mass, held, rest, stiffness, cand, self_radius,
+                                                  use_self, self_friction, nx, ny, relaxation, contact_radius,
+                                                  box_center, box_half, picker_q, picker_radius, e, 0, i)
+                block_barrier(lane)
+            # finalize reads and writes only particle i (as does the next predict): no barrier after it
+            if iterations % 2 == 0:
+                for i in range(lane, n, width):
+                    finalize_particle(x0s, qs, inv_mass, held, contact_radius, box_center, box_half, gdt, damp,
+                                      dt, friction, sleep_speed, max_speed, qs, qd, e, 0, i)
+            else:
+                for i in range(lane, n, width):
+                    finalize_particle(x0s, xs, inv_mass, held, contact_radius, box_center, box_half, gdt, damp,
+                                      dt, friction, sleep_speed, max_speed, qs, qd, e, 0, i)
+        block_barrier(lane)
+        wp.tile_store(q, qs, offset=(e, 0))
+
+    return substeps_shared

@@ -123,6 +123,11 @@ class SimConfig:
                       whole env's passes on one SM; bench_sim_<device>.json and
                       bench_fused_threads_<device>.json in experiments/results/). On the CPU a block is one
                       thread, so any value > 0 runs the fused loop serially per env
+    substep_shared:   the fused kernel holds the env's positions (q, its ping-pong partner, the substep
+                      start) in the block's shared memory across the simulator step
+                      (kernels.substeps_shared_kernel), so the passes' neighbour reads do not go to
+                      global memory; needs substep_block > 0 and 36 bytes per particle of shared memory
+                      (the default 40 x 40 grid fits, the 120 x 120 one does not). Bitwise the same result
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
@@ -159,6 +164,7 @@ class SimConfig:
     self_search: str = "grid"
     grid_block: int = 256
     substep_block: int = 0
+    substep_shared: bool = False
     solver: str = "pbd"
     density: float = 0.2
     stretch_compliance: float = 0.01
@@ -181,6 +187,9 @@ class SimConfig:
             raise ValueError(f"SimConfig.xpbd_sweep must be one of {XPBD_SWEEPS}, got {self.xpbd_sweep!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"SimConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.substep_shared and not self.substep_block:
+            raise ValueError("SimConfig.substep_shared runs in the fused substep kernel: set substep_block > 0 "
+                             "(threads per env) with it")
         if self.substep_block and self.solver != "pbd":
             raise ValueError(f"SimConfig.substep_block fuses the PBD passes only; set it to 0 for solver "
                              f"{self.solver!r}")

@@ -56,7 +56,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
             picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
             q, qd, picker_q, held, x0, xa, cand, cand_d,
-            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence))
+            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence),
+            parallel=not fused)  # the fused kernels are tile kernels (see over_env_slices)
 
     def step_envs(
         rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
@@ -105,7 +106,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                            cfg.self_friction, nx, ny, cfg.relaxation, contact_radius, box_center,
                                            box_half, picker_q, picker_radius, gdt, damp, dt, cfg.friction,
                                            cfg.substep_sleep_speed, cfg.max_speed, cfg.substeps, cfg.iterations],
-                                [q, qd, x0, xa], cfg.substep_block)
+                                [q, qd, x0, xa], cfg.substep_block,
+                                K.substeps_shared_kernel(n) if cfg.substep_shared else K.substeps_block_kernel)
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
@@ -160,11 +162,24 @@ def grid_launch(serial, block, num_envs: int, inputs: list, outputs: list, block
         wp.launch(serial, dim=num_envs, inputs=inputs, outputs=outputs)
 
 
-def launch_substeps(num_envs: int, inputs: list, outputs: list, block_dim: int):
-    """The fused substeps (kernels.substeps_block_kernel): one block of ``block_dim`` threads per env
-    on a GPU; on the CPU Warp runs a block as one thread."""
-    wp.launch_tiled(K.substeps_block_kernel, dim=[num_envs], inputs=inputs, outputs=outputs,
+def launch_substeps(num_envs: int, inputs: list, outputs: list, block_dim: int, kernel):
+    """The fused substeps (kernels.substeps_block_kernel, or its shared-memory version): one block of
+    ``block_dim`` threads per env on a GPU; on the CPU Warp runs a block as one thread."""
+    wp.launch_tiled(kernel, dim=[num_envs], inputs=inputs, outputs=outputs,
                     block_dim=block_dim if outputs[0].device.is_cuda else 1)
+
+
+# kernels.substeps_shared_kernel's shared memory per particle (q, its ping-pong partner and the substep
+# start, vec3 of float32 each), and the most one block may have on a Hopper GPU (H100, H200)
+SHARED_BYTES_PER_PARTICLE = 3 * 12
+SHARED_BYTES_MAX = 227 * 1024
+
+
+def check_shared_fits(n: int) -> None:
+    if SHARED_BYTES_PER_PARTICLE * n > SHARED_BYTES_MAX:
+        raise ValueError(f"SimConfig.substep_shared needs {SHARED_BYTES_PER_PARTICLE * n} bytes of shared memory "
+                         f"for {n} particles, more than a block has ({SHARED_BYTES_MAX}); set substep_shared=False "
+                         f"for this grid")
 
 
 def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], tuple]]:
@@ -191,6 +206,8 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
     gs = cfg.solver == "xpbd" and cfg.xpbd_sweep == "gauss_seidel"
+    if cfg.substep_shared:
+        check_shared_fits(n)
     fn = _step_callable(cfg, model.nx, model.ny, graph_mode or warp_bridge.default_graph_mode())
     # the per-env cell table: 4 cells per particle keeps a flat cloth at its natural cell size
     cells = 4 * n if cfg.self_collision and cfg.self_search == "grid" else 1
