@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # On the GPU machine (device tool), after .devwarp/b/unpack.sh: the GPU tests and benchmarks.
-# Usage: bash experiments/device/gpu_sim.sh [tests|grid|bench|study|render|train_state|train_image|train|all]...
+# Usage: bash experiments/device/gpu_sim.sh [tests|grid|shared|bench|study|render|train_state|train_image|train|all]...
 # (grid: the self-collision grid's block kernels and the fused substep kernel, SimConfig.grid_block and
 # SimConfig.substep_block, checked by the gpu-marked parity tests and
 # timed beside the one-thread loops, Warp and the twin in one process; COMMIT=<sha> stamps the records)
@@ -26,6 +26,11 @@ for what in "${@:-all}"; do
     python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py 2>&1 | tail -n 15 | tee "$OUT/tests_gpu.txt"
     python3 experiments/bench_sim.py --tasks cloth cloth_reference rope --grid-blocks 0 256 --substep-blocks 0 256 \
       --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
+  fi
+  if [[ $what == shared ]]; then  # the fused kernel, positions in global or shared memory (SimConfig.substep_shared)
+    python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py -k fused 2>&1 | tail -n 5 | tee "$OUT/tests_gpu.txt"
+    python3 experiments/bench_sim.py --tasks cloth --backends warp jax --grid-blocks 256 \
+      --substep-blocks 0 256 256:shared 1024:shared --out "$OUT/bench_shared_gpu.json" 2>&1 | tee "$OUT/bench_shared.txt"
   fi
   if [[ $what == bench || $what == all ]]; then
     python3 experiments/bench_sim.py ${BENCH_ARGS:-} --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
