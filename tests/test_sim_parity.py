@@ -248,3 +248,16 @@ def test_fused_substeps_match_the_per_pass_kernels_on_gpu():
         passes, fused = _fused_vs_passes(gpu, blocks=(256, 96, 32), shared=shared)
         for f in fused:
             np.testing.assert_array_equal(f, passes)
+
+
+def test_kernel_modules_compile_without_adjoints():
+    # nothing differentiates through Warp here; the adjoints were most of a module's first-load compile
+    # (experiments/bench_compile.py) and pushed the shared kernel's first GPU launch past a section limit
+    import warp as wp
+
+    from dmfd_jax.render import kernels as render_kernels
+    from dmfd_jax.sim import kernels
+
+    for module in (kernels, render_kernels):
+        assert wp.get_module(module.__name__).options["enable_backward"] is False, module.__name__
+    assert kernels.substeps_shared_kernel(16).options["enable_backward"] is False  # its own "unique" module

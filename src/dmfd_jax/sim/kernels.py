@@ -16,6 +16,11 @@ from typing import Any
 
 import warp as wp
 
+# Nothing differentiates through these kernels (JAX never asks Warp for gradients), so Warp is told not
+# to generate their adjoints: the backward code is most of what NVRTC / the CPU compiler spend a module's
+# first-load minutes on, and of its shared-memory sizing.
+wp.set_module_options({"enable_backward": False})
+
 EPS = wp.constant(1e-9)
 CONTACT_TOL = wp.constant(1e-4)
 FILTER = wp.constant(2)  # model.SELF_COLLISION_FILTER
@@ -1153,7 +1158,7 @@ def substeps_shared_kernel(n: int):
     """The shared-memory fused substep kernel for clothes of ``n`` particles (same arguments as
     substeps_block_kernel; x0 and xa are unused, their shared tiles stand in for them)."""
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def substeps_shared(
         inv_mass: wp.array2d(dtype=float),
         held: wp.array2d(dtype=wp.int32),
