@@ -219,6 +219,20 @@ def test_fused_substeps_match_the_per_pass_kernels_on_cpu(monkeypatch, iteration
     assert np.max(np.abs(passes[-1] - passes[0])) > 1e-2, "the scene should move"
 
 
+@pytest.mark.parametrize("shared", [False, True])
+def test_fused_substeps_match_with_many_lanes_per_block_on_cpu(monkeypatch, shared):
+    # Warp's CPU fibers run a block's lanes as the GPU's threads would (wp.config.enable_cpu_blocks): 64
+    # lanes over the scene's 144 particles leave the last chunk partly masked, 7 lanes run 21 chunks.
+    # This checks the lane / chunk / mask arithmetic and the barriers' placement; the fibers do not model
+    # a block that deadlocks on a barrier inside unequal per-thread loops (the gpu test below runs on a GPU)
+    import warp as wp
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    passes, fused = _fused_vs_passes(blocks=(64, 7), shared=shared)
+    for f in fused:
+        np.testing.assert_array_equal(f, passes)
+
+
 def test_fused_substeps_reject_xpbd():
     with pytest.raises(ValueError, match="substep_block fuses the PBD passes only"):
         sim.SimConfig(solver="xpbd", substep_block=64)

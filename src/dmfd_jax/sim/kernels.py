@@ -392,6 +392,25 @@ def grid_candidates_kernel(
 # Each per-particle kernel of a substep (predict, solve, finalize) is a wp.func called by its
 # one-pass kernel and by the fused substep kernel below, so both paths run the same code.
 @wp.func
+def predicted(
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    qd: wp.array2d(dtype=wp.vec3),
+    gdt: float,
+    damp: float,
+    dt: float,
+    x: wp.vec3,
+    e: int,
+    i: int,
+):
+    """Particle i's predicted position from x: x + v dt for a free particle, x for a held one."""
+    if eff_w(inv_mass, held, e, i) > 0.0:
+        v = (qd[e, i] + wp.vec3(0.0, -gdt, 0.0)) * damp
+        return x + v * dt
+    return x
+
+
+@wp.func
 def predict_particle(
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
@@ -399,17 +418,14 @@ def predict_particle(
     gdt: float,
     damp: float,
     dt: float,
-    x0: Any,
-    q: Any,
+    x0: wp.array2d(dtype=wp.vec3),
+    q: wp.array2d(dtype=wp.vec3),
     e: int,
-    ep: int,
     i: int,
 ):
-    x = q[ep, i]
-    x0[ep, i] = x
-    if eff_w(inv_mass, held, e, i) > 0.0:
-        v = (qd[e, i] + wp.vec3(0.0, -gdt, 0.0)) * damp
-        q[ep, i] = x + v * dt
+    x = q[e, i]
+    x0[e, i] = x
+    q[e, i] = predicted(inv_mass, held, qd, gdt, damp, dt, x, e, i)
 
 
 @wp.kernel
@@ -425,7 +441,7 @@ def predict_kernel(
 ):
     """x0 <- q; q <- q + v dt with v = (qd + g dt) * damp for free particles (in place)."""
     e, i = wp.tid()
-    predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, e, i)
+    predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
 
 
 @wp.func
@@ -975,9 +991,9 @@ def step_sleep_kernel(
 
 
 @wp.func
-def finalize_particle(
-    x0: Any,
-    xf: Any,
+def finalized(
+    start: wp.vec3,
+    x: wp.vec3,
     inv_mass: wp.array2d(dtype=float),
     held: wp.array2d(dtype=wp.int32),
     contact_radius: wp.array(dtype=float),
@@ -989,18 +1005,15 @@ def finalize_particle(
     friction: float,
     sleep_speed: float,
     max_speed: float,
-    q: Any,
     qd: wp.array2d(dtype=wp.vec3),
     e: int,
-    ep: int,
     i: int,
 ):
-    start = x0[ep, i]
+    """Particle i's (position, velocity) at the end of a substep from its start and its solved
+    position x (finalize_kernel's body, returned rather than written: the shared-memory kernel
+    writes them its own way)."""
     if eff_w(inv_mass, held, e, i) <= 0.0:
-        q[ep, i] = start
-        qd[e, i] = wp.vec3(0.0, 0.0, 0.0)
-        return
-    x = xf[ep, i]
+        return start, wp.vec3(0.0, 0.0, 0.0)
     r = contact_radius[e]
     # contact_normal
     normal = wp.vec3(0.0, 1.0, 0.0)
@@ -1038,7 +1051,32 @@ def finalize_particle(
         speed = 0.0
     if speed > max_speed:
         v = v * (max_speed / wp.max(speed, EPS))
-    q[ep, i] = x
+    return x, v
+
+
+@wp.func
+def finalize_particle(
+    x0: wp.array2d(dtype=wp.vec3),
+    xf: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    gdt: float,
+    damp: float,
+    dt: float,
+    friction: float,
+    sleep_speed: float,
+    max_speed: float,
+    q: wp.array2d(dtype=wp.vec3),
+    qd: wp.array2d(dtype=wp.vec3),
+    e: int,
+    i: int,
+):
+    x, v = finalized(x0[e, i], xf[e, i], inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt,
+                     friction, sleep_speed, max_speed, qd, e, i)
+    q[e, i] = x
     qd[e, i] = v
 
 
@@ -1064,7 +1102,7 @@ def finalize_kernel(
     predicted approach speed), v = dx / dt, sleep threshold, speed clamp. In place on q, qd."""
     e, i = wp.tid()
     finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
-                      sleep_speed, max_speed, q, qd, e, e, i)
+                      sleep_speed, max_speed, q, qd, e, i)
 
 
 # --- all substeps of one simulator step in one launch (SimConfig.substep_block; warp_ops) -----------
@@ -1125,7 +1163,7 @@ def substeps_block_kernel(
     n = q.shape[1]
     for _s in range(substeps):
         for i in range(lane, n, width):
-            predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, e, i)
+            predict_particle(inv_mass, held, qd, gdt, damp, dt, x0, q, e, i)
         block_barrier(lane)
         for it in range(iterations):
             # Jacobi ping-pong: even passes read q and write xa, odd passes the other way round
@@ -1140,7 +1178,7 @@ def substeps_block_kernel(
         xf = wp.where(iterations % 2 == 0, q, xa)  # where the last pass landed
         for i in range(lane, n, width):
             finalize_particle(x0, xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp, dt, friction,
-                              sleep_speed, max_speed, q, qd, e, e, i)
+                              sleep_speed, max_speed, q, qd, e, i)
 
 
 # --- the fused substeps with the env's positions in shared memory (SimConfig.substep_shared) ------
@@ -1191,37 +1229,51 @@ def substeps_shared_kernel(n: int):
     ):
         e, lane = wp.tid()
         width = wp.block_dim()
+        # Every thread runs the same number of chunks (slot i = chunk * width + lane, masked past n):
+        # writes into a shared tile are cooperative (tile_scatter_masked synchronises the block after
+        # them), and an element assignment (t[0, i] = v) would synchronise inside a per-thread loop of
+        # unequal trip counts, which deadlocks a GPU block. Reads (t[0, j]) do not synchronise.
+        chunks = (n + width - 1) // width
         qs = wp.tile_load(q, shape=(1, n), offset=(e, 0), storage="shared")
         xs = wp.tile_zeros(shape=(1, n), dtype=wp.vec3, storage="shared")
         x0s = wp.tile_zeros(shape=(1, n), dtype=wp.vec3, storage="shared")
         block_barrier(lane)
         for _s in range(substeps):
-            for i in range(lane, n, width):
-                predict_particle(inv_mass, held, qd, gdt, damp, dt, x0s, qs, e, 0, i)
-            block_barrier(lane)
+            for c in range(chunks):
+                i = c * width + lane
+                k = wp.min(i, n - 1)  # a masked slot computes particle n - 1 and writes nothing
+                x = qs[0, k]
+                wp.tile_scatter_masked(x0s, 0, k, x, i < n)
+                wp.tile_scatter_masked(qs, 0, k, predicted(inv_mass, held, qd, gdt, damp, dt, x, e, k), i < n)
             for it in range(iterations):
-                # Jacobi ping-pong between the two tiles: even passes read qs and write xs
-                if it % 2 == 0:
-                    for i in range(lane, n, width):
-                        xs[0, i] = solve_particle(qs, x0s, inv_mass, held, rest, stiffness, cand, self_radius,
-                                                  use_self, self_friction, nx, ny, relaxation, contact_radius,
-                                                  box_center, box_half, picker_q, picker_radius, e, 0, i)
-                else:
-                    for i in range(lane, n, width):
-                        qs[0, i] = solve_particle(xs, x0s, inv_mass, held, rest, stiffness, cand, self_radius,
-                                                  use_self, self_friction, nx, ny, relaxation, contact_radius,
-                                                  box_center, box_half, picker_q, picker_radius, e, 0, i)
-                block_barrier(lane)
-            # finalize reads and writes only particle i (as does the next predict): no barrier after it
-            if iterations % 2 == 0:
-                for i in range(lane, n, width):
-                    finalize_particle(x0s, qs, inv_mass, held, contact_radius, box_center, box_half, gdt, damp,
-                                      dt, friction, sleep_speed, max_speed, qs, qd, e, 0, i)
-            else:
-                for i in range(lane, n, width):
-                    finalize_particle(x0s, xs, inv_mass, held, contact_radius, box_center, box_half, gdt, damp,
-                                      dt, friction, sleep_speed, max_speed, qs, qd, e, 0, i)
-        block_barrier(lane)
+                # Jacobi ping-pong between the two tiles: even passes read qs and write xs. A pass only
+                # writes the tile it does not read, and the scatter's synchronisation after the last chunk
+                # makes the whole pass visible before the next one reads it.
+                for c in range(chunks):
+                    i = c * width + lane
+                    k = wp.min(i, n - 1)
+                    if it % 2 == 0:
+                        p = solve_particle(qs, x0s, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                           self_friction, nx, ny, relaxation, contact_radius, box_center, box_half,
+                                           picker_q, picker_radius, e, 0, k)
+                        wp.tile_scatter_masked(xs, 0, k, p, i < n)
+                    else:
+                        p = solve_particle(xs, x0s, inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                                           self_friction, nx, ny, relaxation, contact_radius, box_center, box_half,
+                                           picker_q, picker_radius, e, 0, k)
+                        wp.tile_scatter_masked(qs, 0, k, p, i < n)
+            # finalize reads and writes only particle i (as does the next predict)
+            for c in range(chunks):
+                i = c * width + lane
+                k = wp.min(i, n - 1)
+                xf = qs[0, k]
+                if iterations % 2 == 1:
+                    xf = xs[0, k]  # where the last pass landed
+                x, v = finalized(x0s[0, k], xf, inv_mass, held, contact_radius, box_center, box_half, gdt, damp,
+                                 dt, friction, sleep_speed, max_speed, qd, e, k)
+                if i < n:
+                    qd[e, i] = v
+                wp.tile_scatter_masked(qs, 0, k, x, i < n)
         wp.tile_store(q, qs, offset=(e, 0))
 
     return substeps_shared

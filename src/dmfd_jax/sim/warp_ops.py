@@ -164,9 +164,11 @@ def grid_launch(serial, block, num_envs: int, inputs: list, outputs: list, block
 
 def launch_substeps(num_envs: int, inputs: list, outputs: list, block_dim: int, kernel):
     """The fused substeps (kernels.substeps_block_kernel, or its shared-memory version): one block of
-    ``block_dim`` threads per env on a GPU; on the CPU Warp runs a block as one thread."""
+    ``block_dim`` threads per env on a GPU; on the CPU Warp runs a block as one thread, unless
+    ``wp.config.enable_cpu_blocks`` asks for its cooperative fibers (the tests' GPU-like blocks)."""
+    cpu_lanes = block_dim if wp.config.enable_cpu_blocks else 1
     wp.launch_tiled(kernel, dim=[num_envs], inputs=inputs, outputs=outputs,
-                    block_dim=block_dim if outputs[0].device.is_cuda else 1)
+                    block_dim=block_dim if outputs[0].device.is_cuda else cpu_lanes)
 
 
 # kernels.substeps_shared_kernel's shared memory per particle (q, its ping-pong partner and the substep
