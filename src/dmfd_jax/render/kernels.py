@@ -35,8 +35,8 @@ from __future__ import annotations
 import warp as wp
 
 # Nothing differentiates through these kernels (JAX never asks Warp for gradients), so Warp is told not
-# to generate their adjoints: the backward code is most of what NVRTC / the CPU compiler spend a module's
-# first-load minutes on, and of its shared-memory sizing.
+# to generate their adjoints, which are most of a module's first-load compile time for the CPU and the
+# GPU alike (experiments/bench_compile.py).
 wp.set_module_options({"enable_backward": False})
 
 NEAR = wp.constant(0.01)  # FleX near plane (m); hits closer than this are ignored
