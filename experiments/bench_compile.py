@@ -22,7 +22,7 @@ from pathlib import Path
 
 from dmfd_jax.provenance import command, commit
 
-MODULES = ["dmfd_jax.sim.kernels", "dmfd_jax.render.kernels", "shared:1600"]
+MODULES = ["dmfd_jax.sim.kernels", "dmfd_jax.render.kernels", "shared:1600:256"]
 
 _CHILD = r"""
 import json, sys, tempfile, time
@@ -33,7 +33,7 @@ wp.init()
 name, backward = sys.argv[1], sys.argv[2] == "1"
 if name.startswith("shared:"):
     from dmfd_jax.sim import kernels
-    kernel = kernels.substeps_shared_kernel(int(name.split(":")[1]))
+    kernel = kernels.substeps_shared_kernel(*map(int, name.split(":")[1:]))
     kernel.options["enable_backward"] = backward  # the kernel's own flag wins over its module's
     module = kernel.module
 else:
@@ -57,7 +57,7 @@ def time_module(name: str, backward: bool) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--modules", nargs="+", default=MODULES,
-                    help="python modules of Warp kernels, or shared:N (kernels.substeps_shared_kernel(N))")
+                    help="python modules of Warp kernels, or shared:N:B (kernels.substeps_shared_kernel(N, B))")
     ap.add_argument("--out", type=str, default=str(Path(__file__).parent / "results" / "bench_compile_cpu.json"))
     args = ap.parse_args(argv)
     records = []

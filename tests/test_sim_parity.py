@@ -213,7 +213,7 @@ def test_fused_substeps_match_the_per_pass_kernels_on_cpu(monkeypatch, iteration
     launch = warp_ops.launch_substeps
     monkeypatch.setattr(warp_ops, "launch_substeps", lambda *a: calls.append(a[-2:]) or launch(*a))
     passes, (fused,) = _fused_vs_passes(iterations=iterations, shared=shared)
-    want = kernels.substeps_shared_kernel(passes.shape[2]) if shared else kernels.substeps_block_kernel
+    want = kernels.substeps_shared_kernel(passes.shape[2], 64) if shared else kernels.substeps_block_kernel
     assert calls and {c[0] for c in calls} == {64} and all(c[1] is want for c in calls), "the fused kernel did not run"
     np.testing.assert_array_equal(fused, passes)
     assert np.max(np.abs(passes[-1] - passes[0])) > 1e-2, "the scene should move"
@@ -274,4 +274,4 @@ def test_kernel_modules_compile_without_adjoints():
 
     for module in (kernels, render_kernels):
         assert wp.get_module(module.__name__).options["enable_backward"] is False, module.__name__
-    assert kernels.substeps_shared_kernel(16).options["enable_backward"] is False  # its own "unique" module
+    assert kernels.substeps_shared_kernel(16, 32).options["enable_backward"] is False  # its own "unique" module

@@ -1192,11 +1192,14 @@ def substeps_block_kernel(
 
 
 @functools.cache
-def substeps_shared_kernel(n: int):
-    """The shared-memory fused substep kernel for clothes of ``n`` particles (same arguments as
-    substeps_block_kernel; x0 and xa are unused, their shared tiles stand in for them)."""
+def substeps_shared_kernel(n: int, block_dim: int):
+    """The shared-memory fused substep kernel for clothes of ``n`` particles launched with ``block_dim``
+    threads per env (same arguments as substeps_block_kernel; x0 and xa are unused, their shared tiles
+    stand in for them). ``block_dim`` is the kernel's launch bound, so the CUDA compiler keeps its
+    registers within what a block of that many threads may have (up to 1024 threads x 64 registers)
+    instead of failing the launch."""
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=block_dim)
     def substeps_shared(
         inv_mass: wp.array2d(dtype=float),
         held: wp.array2d(dtype=wp.int32),
