@@ -107,7 +107,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                            box_half, picker_q, picker_radius, gdt, damp, dt, cfg.friction,
                                            cfg.substep_sleep_speed, cfg.max_speed, cfg.substeps, cfg.iterations],
                                 [q, qd, x0, xa], cfg.substep_block,
-                                K.substeps_shared_kernel(n, cfg.substep_block) if cfg.substep_shared else K.substeps_block_kernel)
+                                (K.substeps_shared_kernel(n, cfg.substep_block) if cfg.substep_shared
+                                 else K.substeps_block_kernel))
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
