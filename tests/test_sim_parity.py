@@ -266,7 +266,7 @@ def test_fused_substeps_match_the_per_pass_kernels_on_gpu():
 
 def test_kernel_modules_compile_without_adjoints():
     # nothing differentiates through Warp here; the adjoints were most of a module's first-load compile
-    # (experiments/bench_compile.py) and pushed the shared kernel's first GPU launch past a section limit
+    # (experiments/bench_compile.py) and part of what kept the shared kernel's first GPU timing from ending
     import warp as wp
 
     from dmfd_jax.render import kernels as render_kernels

@@ -127,7 +127,8 @@ class SimConfig:
                       start) in the block's shared memory across the simulator step
                       (kernels.substeps_shared_kernel), so the passes' neighbour reads do not go to
                       global memory; needs substep_block > 0 and 36 bytes per particle of shared memory
-                      (the default 40 x 40 grid fits, the 120 x 120 one does not). Bitwise the same result
+                      (the default 40 x 40 grid fits, the 120 x 120 one does not). Bitwise the per-pass
+                      launches' result in the CPU tests; its GPU speed and GPU parity are not measured yet
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
