@@ -39,6 +39,11 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
     a_stretch, a_shear, a_bend = xpbd_coefficients(cfg)
     colours = gs_colours(cfg, nx, ny) if gs else ()
     fused = cfg.substep_block > 0  # SimConfig rejects it for XPBD
+    if cfg.substep_shared:
+        check_shared_fits(nx * ny)
+    # chosen once per callable, not per simulator step
+    fused_kernel = (K.substeps_shared_kernel(nx * ny, cfg.substep_block) if cfg.substep_shared
+                    else K.substeps_block_kernel)
 
     def env_step(
         rest: _A2F, stiffness: _A2F, contact_radius: _A1F, self_radius: _A1F,
@@ -106,9 +111,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                            cfg.self_friction, nx, ny, cfg.relaxation, contact_radius, box_center,
                                            box_half, picker_q, picker_radius, gdt, damp, dt, cfg.friction,
                                            cfg.substep_sleep_speed, cfg.max_speed, cfg.substeps, cfg.iterations],
-                                [q, qd, x0, xa], cfg.substep_block,
-                                (K.substeps_shared_kernel(n, cfg.substep_block) if cfg.substep_shared
-                                 else K.substeps_block_kernel))
+                                [q, qd, x0, xa], cfg.substep_block, fused_kernel)
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
@@ -209,8 +212,6 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
     gs = cfg.solver == "xpbd" and cfg.xpbd_sweep == "gauss_seidel"
-    if cfg.substep_shared:
-        check_shared_fits(n)
     fn = _step_callable(cfg, model.nx, model.ny, graph_mode or warp_bridge.default_graph_mode())
     # the per-env cell table: 4 cells per particle keeps a flat cloth at its natural cell size
     cells = 4 * n if cfg.self_collision and cfg.self_search == "grid" else 1
