@@ -24,8 +24,10 @@ from dmfd_jax.training.inputs import get_demos, make_env
 def main(config: TrainConfig) -> dict:
     try:
         config = resolve_config(config)
-        env, params = make_env(config.env, config.num_envs, config.obs_mode, config.horizon, config.env_overrides)
-        eval_env, _ = make_env(config.env, config.eval_episodes, config.obs_mode, config.horizon, config.env_overrides)
+        env, params = make_env(config.env, config.num_envs, config.obs_mode, config.horizon, config.env_overrides,
+                               config.sim_kernel)
+        eval_env, _ = make_env(config.env, config.eval_episodes, config.obs_mode, config.horizon, config.env_overrides,
+                               config.sim_kernel)
         demos, params = get_demos(config, env, params)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -144,3 +144,43 @@ def test_resolve_config_checks_env_overrides_against_the_spec_and_keeps_a_tuple(
             resolve_config(TrainConfig(env="cloth_fold_diag", budget="cpu", env_overrides=bad))
     with pytest.raises(ValueError, match="test env"):
         resolve_config(TrainConfig(env="probe", budget="cpu", env_overrides=("object.resolution=12",)))
+
+
+def test_sim_kernel_is_a_speed_choice_the_env_steps_with_and_bad_names_are_refused():
+    # TrainConfig.sim_kernel reaches the env's simulator config and nothing else: the same states and rewards
+    # (bitwise, CPU) from the per-pass, fused and shared kernels, on a cloth task and on the rope; an unknown
+    # kernel, or a fused one on a test env without a simulator, is one clear error before anything trains
+    import jax
+    import numpy as np
+
+    from dmfd_jax.training.inputs import make_env
+
+    for name, overrides in (("cloth_fold_diag", ("object.resolution=10",)), ("straighten_rope", ())):
+        runs = []
+        for kernel in ("passes", "fused", "shared"):
+            env, params = make_env(name, 2, "state", overrides=overrides, sim_kernel=kernel)
+            cfg = env.step_config
+            assert (cfg.substep_block > 0, cfg.substep_shared) == (kernel != "passes", kernel == "shared")
+            key = jax.random.PRNGKey(0)
+            state, _ = env.reset(key, params)
+            rewards = []
+            for a in jax.random.uniform(jax.random.PRNGKey(1), (4, 2, env.action_dim), minval=-1, maxval=1):
+                state, ts = env.step(key, state, a, params)
+                rewards.append(np.asarray(ts.reward))
+            runs.append((np.asarray(state.sim.particle_q), np.asarray(rewards)))
+        for q, r in runs[1:]:
+            np.testing.assert_array_equal(q, runs[0][0])
+            np.testing.assert_array_equal(r, runs[0][1])
+    with pytest.raises(ValueError, match="unknown sim kernel 'tiles'"):
+        make_env("straighten_rope", 1, "state", sim_kernel="tiles")
+    with pytest.raises(ValueError, match="has no simulator"):
+        make_env("probe", 1, "state", sim_kernel="shared")
+    with pytest.raises(ValueError, match="unknown sim_kernel 'tiles'"):
+        resolve_config(TrainConfig(env="probe", budget="cpu", sim_kernel="tiles"))
+    c = resolve_config(TrainConfig(env="cloth_fold_diag", budget="cpu", sim_kernel="shared"))
+    assert c.sim_kernel == "shared"
+    from dmfd_jax.sim.defaults import cloth_config, with_kernel
+
+    with pytest.raises(ValueError, match="fuses the PBD passes only"):
+        with_kernel(cloth_config(40, solver="xpbd"), "fused")
+    assert with_kernel(cloth_config(40, solver="xpbd"), "passes").solver == "xpbd"

@@ -220,3 +220,19 @@ def test_reference_convergence_pairs_folds_of_one_grid_only(tmp_path):
     with pytest.raises(ValueError, match="JSON list"):
         (tmp_path / "c.json").write_text("{}")
         mod.reference_folds([str(tmp_path / "c.json")])
+
+
+def test_pick_kernel_takes_the_shared_kernel_only_when_its_gpu_tests_passed_and_it_is_faster():
+    mod = load_script("device/pick_kernel")
+
+    def row(block, shared, speed, batch=1):
+        return {"task": "cloth", "backend": "warp", "batch": batch, "substep_block": block,
+                "substep_shared": shared, "env_steps_per_s": speed}
+
+    ok = "2 passed, 3 deselected in 40.1s"
+    rows = [row(0, False, 190.0), row(256, False, 59.0), row(256, True, 400.0), row(0, False, 9000.0, 1024)]
+    assert mod.pick(rows, ok, 1.2)[0] == "shared"
+    assert mod.pick(rows, "1 failed, 1 passed", 1.2)[0] == "passes"
+    assert mod.pick(rows, "", 1.2)[0] == "passes"  # the tests ran out of time: no summary line
+    assert mod.pick([row(0, False, 190.0), row(256, True, 200.0)], ok, 1.2)[0] == "passes"  # not faster enough
+    assert mod.pick([row(0, False, 190.0)], ok, 1.2)[0] == "passes"  # the shared timing is missing

@@ -56,3 +56,27 @@ def cloth_config(resolution: int, iterations: int | None = None, solver: str = "
     if iterations is None:
         iterations = CLOTH_CONFIG.iterations if resolution >= REFERENCE_CLOTH_RESOLUTION else DEFAULT_CLOTH_ITERATIONS
     return dataclasses.replace(CLOTH_CONFIG, iterations=iterations, **overrides)
+
+
+# How Warp runs a PBD simulator step's substeps and passes; every choice gives the same result (bitwise in
+# tests/test_sim_parity.py), so the choice is the run's, not the environment's: it is not in a spec, its hash
+# or a start-state bank's key. "passes": one launch per predict / pass / finalize (the reference path, the
+# fastest at large batches); "fused": one launch per simulator step, one thread block per env, positions in
+# global memory; "shared": the same with the env's positions in the block's shared memory (a grid up to
+# warp_ops.SHARED_BYTES_MAX / 36 bytes per particle). The fused kernels are for small batches, where the
+# per-pass path is bound by its ~430 launches per env step (issue 15).
+SIM_KERNELS = ("passes", "fused", "shared")
+FUSED_THREADS = 256  # threads per env of the fused kernels (bench_sim.py --substep-blocks times others)
+
+
+def with_kernel(cfg: SimConfig, kernel: str) -> SimConfig:
+    """``cfg`` run by ``kernel`` (one of :data:`SIM_KERNELS`); one-line ValueError for an unknown name or a
+    fused kernel asked of a solver it does not run (XPBD)."""
+    if kernel not in SIM_KERNELS:
+        raise ValueError(f"unknown sim kernel {kernel!r}; valid: {', '.join(SIM_KERNELS)}")
+    if kernel == "passes":
+        return dataclasses.replace(cfg, substep_block=0, substep_shared=False)
+    if cfg.solver != "pbd":
+        raise ValueError(f"sim kernel {kernel!r} fuses the PBD passes only; the {cfg.solver!r} solver runs "
+                         "with kernel 'passes'")
+    return dataclasses.replace(cfg, substep_block=FUSED_THREADS, substep_shared=kernel == "shared")

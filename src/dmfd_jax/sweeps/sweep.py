@@ -289,7 +289,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
     def env_for(c: TrainConfig, n: int):
         k = (c.env, n, c.obs_mode, c.horizon, c.env_overrides)
         if k not in envs:
-            envs[k] = make_env(c.env, n, c.obs_mode, c.horizon, c.env_overrides)
+            envs[k] = make_env(c.env, n, c.obs_mode, c.horizon, c.env_overrides, c.sim_kernel)
         return envs[k]
 
     for name, c in entries:

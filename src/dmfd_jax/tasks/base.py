@@ -42,6 +42,7 @@ from flax import struct
 
 from .. import sim
 from ..sim import Model, SimConfig, SimState
+from ..sim.defaults import with_kernel
 from ..types import Observation, TimeStep
 from .spec import PickerSpec, TaskSpec, to_dict
 
@@ -321,6 +322,8 @@ class TaskEnv:
     obs_mode: str = "state"
     horizon: int = 75
     backend: str = "warp"
+    # how Warp runs the simulator's passes (sim.defaults.SIM_KERNELS): the same result, a speed choice
+    sim_kernel: str = "passes"
 
     def __post_init__(self):
         if self.obs_mode not in OBS_MODES:
@@ -331,6 +334,7 @@ class TaskEnv:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.backend not in sim.BACKENDS:
             raise ValueError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
+        self.step_config  # noqa: B018 - an unknown kernel, or one the task's solver lacks, fails here
 
     # -- sizes --------------------------------------------------------------------------------
     @property
@@ -348,6 +352,12 @@ class TaskEnv:
     @property
     def state_dim(self) -> int:
         return self.task.state_dim
+
+    @property
+    def step_config(self) -> SimConfig:
+        """The task's simulator settings run by :attr:`sim_kernel` (what ``step`` simulates with; the bank is
+        settled with the task's own, which gives the same states)."""
+        return with_kernel(self.task.sim_config, self.sim_kernel)
 
     @property
     def image_shape(self) -> tuple[int, int, int]:
@@ -447,7 +457,7 @@ class TaskEnv:
         if tuple(jnp.shape(action)) != (e, 4 * p):
             raise ValueError(f"action must have shape (E={e}, {4 * p}), got {tuple(jnp.shape(action))}")
         a = jnp.reshape(action, (e, p, 4))
-        s = sim.step(state.model, state.sim, sim.Control(picker_action=a), self.task.sim_config, self.backend)
+        s = sim.step(state.model, state.sim, sim.Control(picker_action=a), self.step_config, self.backend)
         t = state.t + 1
         perf = self.task.performance(s, state.q0)
         obs = self.observe(s, state.model)

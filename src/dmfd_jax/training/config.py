@@ -21,6 +21,7 @@ import jax
 
 from .. import env as env_lib
 from ..agents.config import AGENT_DEFAULTS, ALGOS, AgentConfig, check_agent_config, resolve_agent_config
+from ..sim.defaults import SIM_KERNELS
 from .parallel import resolve_num_devices
 
 PROBE_ENVS = env_lib.TEST_ENVS
@@ -65,6 +66,11 @@ class TrainConfig:
     file in envs/): ``object.resolution=120`` trains a cloth task on the paper's 120 x 120 grid. The demos,
     the evaluation and the checks of a resumed run use the overridden task (a resume must be given the same
     overrides again: a run is refused against a config that differs); the probe test envs take none."""
+    sim_kernel: str = "passes"
+    """How Warp runs the cloth simulator's passes (sim.defaults.SIM_KERNELS): 'passes', one launch each (the
+    reference, fastest at large batches); 'fused' or 'shared', one launch per simulator step per env, the
+    env's positions in global or shared memory (for the few envs of an image run). The same result either
+    way, so a run may resume under another."""
     rsi_prob: float | None = None
     """Probability that a finished training episode restarts by RSI (None: preset; dmfd 0.2 state / 0.3 image)."""
     use_demos: bool | None = None
@@ -144,7 +150,7 @@ class TrainConfig:
 # Checkpointer itself can restore onto any mesh).
 RESUMABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints",
                     "run_dir", "resume", "progress", "tensorboard", "demos_path", "demo_episodes", "demo_batch",
-                    "gif")
+                    "gif", "sim_kernel")
 
 
 # The 'cpu' budget: a run that finishes within 15 minutes on a 2-core machine (`make train` there), so the
@@ -274,6 +280,8 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         raise ValueError(f"unknown ALGO {config.algo!r}; valid: {', '.join(ALGOS)}")
     if config.obs_mode not in ("state", "image"):
         raise ValueError(f"obs_mode must be 'state' or 'image', got {config.obs_mode!r}")
+    if config.sim_kernel not in SIM_KERNELS:
+        raise ValueError(f"unknown sim_kernel {config.sim_kernel!r}; valid: {', '.join(SIM_KERNELS)}")
     preset = ALGOS[config.algo]
     image = config.obs_mode == "image"
     if preset.image_only and not image:

@@ -63,13 +63,20 @@ def check_demos(demos: Transition, env, source: str = "demos") -> None:
                          "in magnitude; actions must be in [-1, 1]")
 
 
-def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None, overrides=()):
+def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None, overrides=(),
+             sim_kernel: str = "passes"):
     """``(env, params)`` by name: :func:`dmfd_jax.env.make` (the tasks and the probe test envs) with
-    its error cut to one line; ``overrides`` (TrainConfig.env_overrides) replace task-spec fields."""
+    its error cut to one line; ``overrides`` (TrainConfig.env_overrides) replace task-spec fields;
+    ``sim_kernel`` (TrainConfig.sim_kernel) is how a task's simulator runs (the probe envs have none)."""
     overrides = check_env_overrides(name, overrides)  # the config's one check: a test env, a bad item
     kwargs = {"overrides": parse_overrides(overrides)} if overrides else {}
     try:
-        return env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon, **kwargs)
+        env, params = env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon, **kwargs)
+        if sim_kernel != "passes":
+            if not hasattr(env, "sim_kernel"):
+                raise ValueError(f"env {name!r} has no simulator: sim_kernel must stay 'passes', got {sim_kernel!r}")
+            env = dataclasses.replace(env, sim_kernel=sim_kernel)
+        return env, params
     except ValueError as err:
         msg = str(err).splitlines()[0] if str(err) else repr(err)
         raise ValueError(msg) from err
