@@ -137,6 +137,25 @@ def bench_sim() -> str:
     return "\n".join(rows)
 
 
+def sim_kernels() -> str:
+    """bench_shared_*.json (bench_sim.py --substep-blocks 0 N N:shared, gpu_sim.sh shared): the cloth step's
+    three kernels (sim.defaults.SIM_KERNELS) side by side per batch, threads per env in brackets."""
+    rows = ["| device | grid | B | per-pass launches | fused, global memory | fused, shared memory | commit |",
+            "|---|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_shared_*.json")):
+        recs = [r for r in json.loads(path.read_text()) if r["backend"] == "warp"]
+        for res, b in sorted({(r["resolution"], r["batch"]) for r in recs}):
+            cell: dict[str, list[str]] = {}
+            for r in recs:
+                if (r["resolution"], r["batch"]) == (res, b):
+                    kind = "shared" if r["substep_shared"] else "fused" if r["substep_block"] else "passes"
+                    threads = f" ({r['substep_block']})" if r["substep_block"] else ""
+                    cell.setdefault(kind, []).append(f"{r['env_steps_per_s']:,.1f}{threads}")
+            cols = " | ".join(", ".join(cell.get(k, ["—"])) for k in ("passes", "fused", "shared"))
+            rows.append(f"| {recs[0]['device']} | {res} | {b} | {cols} | {recs[0].get('commit', '—')} |")
+    return "\n".join(rows)
+
+
 def graph_modes() -> str:
     modes = ("none", "jax", "warp", "warp_staged")
     rows = ["| device | scene | B | " + " | ".join(f"`{m}`" for m in modes) + " | commit |",
@@ -180,7 +199,8 @@ def bench_gym() -> str:
 
 
 TABLES = {"learning": learning, "learning_gpu": learning_gpu, "bench_train": bench_train, "experts": experts,
-          "bench_sim": bench_sim, "graph_modes": graph_modes, "bench_render": bench_render, "bench_gym": bench_gym}
+          "bench_sim": bench_sim, "sim_kernels": sim_kernels, "graph_modes": graph_modes,
+          "bench_render": bench_render, "bench_gym": bench_gym}
 MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 
 
