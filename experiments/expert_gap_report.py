@@ -25,6 +25,10 @@ Jacobi passes (RES[:ITERATIONS], 0 or absent: the task's default, 10 below 120 a
     python experiments/expert_gap_report.py --configs 40 60 80 --out /tmp/gap/trend.json
     python experiments/expert_gap_report.py --tasks cloth_fold_diag --configs 80 --plan drop_gap=3 --out /tmp/gap/x.json
 
+``--set dotted.field=value ...`` replaces task-spec fields (tasks.spec.parse_overrides), e.g. a point-sized
+picker with the same reach, ``--set pickers.radius=0.001 pickers.threshold=0.054``, to see what the picker
+sphere's contact with the cloth does to the gap.
+
 ``--save-final DIR`` writes each run's q0 and final particle positions (npz) for cross-resolution analysis.
 Prints one JSON record per run and writes them all to ``--out``.
 """
@@ -117,9 +121,10 @@ def rollout_fn(e, expert):
     return run
 
 
-def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, save_dir: str | None) -> dict:
+def measure(task: str, res: int, iters: int, plan_items: dict, resample: int, save_dir: str | None,
+            spec_items: dict | None = None) -> dict:
     t0 = time.perf_counter()
-    ov = {"object.resolution": res, **({"object.iterations": iters} if iters else {})}
+    ov = {**(spec_items or {}), "object.resolution": res, **({"object.iterations": iters} if iters else {})}
     e, params = envs.make(task, num_envs=1, overrides=ov)
     tk = e.task
     n = tk.nx
@@ -273,11 +278,14 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", nargs="+", default=["40", "60", "80"], help="RES[:ITERATIONS]")
     ap.add_argument("--plan", nargs="*", default=[], help="DiagonalPlan field=value overrides")
     ap.add_argument("--resample", type=int, default=40, help="edge points of the resampled metric")
+    ap.add_argument("--set", nargs="*", default=[], dest="spec_items",
+                    help="task-spec overrides, dotted.field=value (as make train SET=), e.g. pickers.radius=0.001")
     ap.add_argument("--save-final", default=None, help="directory for npz of q0 / final / trajectory")
     ap.add_argument("--out", default="experiments/results/expert_gap_cpu.json")
     argv = sys.argv[1:] if argv is None else argv
     args = ap.parse_args(argv)
     plan_items = parse_plan(args.plan)
+    spec_items = parse_overrides(args.spec_items)
     stamp = {"device": jax.default_backend(), "commit": provenance.commit(),
              "command": provenance.command(["experiments/expert_gap_report.py", *argv])}
     out = Path(args.out)
@@ -286,7 +294,8 @@ def main(argv=None) -> int:
     for task in args.tasks:
         for c in args.configs:
             res, _, it = c.partition(":")
-            rec = measure(task, int(res), int(it or 0), plan_items, args.resample, args.save_final)
+            rec = measure(task, int(res), int(it or 0), plan_items, args.resample, args.save_final, spec_items)
+            rec["spec_overrides"] = list(args.spec_items)
             rec.update(stamp)
             records.append(rec)
             print(json.dumps(rec), flush=True)
