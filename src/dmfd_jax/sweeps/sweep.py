@@ -287,7 +287,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
     policies: dict[str, Policy] = {}
 
     def env_for(c: TrainConfig, n: int):
-        k = (c.env, n, c.obs_mode, c.horizon, c.env_overrides)
+        k = (c.env, n, c.obs_mode, c.horizon, c.env_overrides, c.sim_kernel)
         if k not in envs:
             envs[k] = make_env(c.env, n, c.obs_mode, c.horizon, c.env_overrides, c.sim_kernel)
         return envs[k]
