@@ -29,8 +29,15 @@ for what in "${@:-all}"; do
   fi
   if [[ $what == shared ]]; then  # the fused kernel, positions in global or shared memory (SimConfig.substep_shared)
     python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py -k fused 2>&1 | tail -n 5 | tee "$OUT/tests_gpu.txt"
-    python3 experiments/bench_sim.py --tasks cloth --backends warp jax --grid-blocks 256 \
+    # Warp alone first (its B = 1 rows decide the kernel below, written after each record), then the twin
+    # beside it at B = 1024 in a second process
+    python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 64 1024 4096 --grid-blocks 256 \
       --substep-blocks 0 256 256:shared 1024:shared --out "$OUT/bench_shared_gpu.json" 2>&1 | tee "$OUT/bench_shared.txt"
+    python3 experiments/bench_sim.py --tasks cloth --backends warp jax --batches 1024 --grid-blocks 256 \
+      --substep-blocks 0 256:shared --out "$OUT/bench_shared_twin_gpu.json" 2>&1 | tee "$OUT/bench_shared_twin.txt"
+    # the kernel a learning run on this machine should take: --sim-kernel "$(cat $OUT/kernel.txt)"
+    /usr/bin/env python3 experiments/device/pick_kernel.py "$OUT/bench_shared_gpu.json" "$OUT/tests_gpu.txt" \
+      > "$OUT/kernel.txt"
   fi
   if [[ $what == bench || $what == all ]]; then
     python3 experiments/bench_sim.py ${BENCH_ARGS:-} --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
