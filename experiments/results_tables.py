@@ -148,8 +148,9 @@ def sim_kernels() -> str:
             cell: dict[str, list[str]] = {}
             for r in recs:
                 if (r["resolution"], r["batch"]) == (res, b):
-                    kind = "shared" if r["substep_shared"] else "fused" if r["substep_block"] else "passes"
-                    threads = f" ({r['substep_block']})" if r["substep_block"] else ""
+                    block = r.get("substep_block", 0)  # records from before the fused kernels have neither field
+                    kind = "shared" if r.get("substep_shared") else "fused" if block else "passes"
+                    threads = f" ({block})" if block else ""
                     cell.setdefault(kind, []).append(f"{r['env_steps_per_s']:,.1f}{threads}")
             cols = " | ".join(", ".join(cell.get(k, ["—"])) for k in ("passes", "fused", "shared"))
             rows.append(f"| {recs[0]['device']} | {res} | {b} | {cols} | {recs[0].get('commit', '—')} |")
