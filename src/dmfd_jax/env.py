@@ -73,7 +73,7 @@ def make(name: str, num_envs: int | None = None, obs_mode: str | None = None, ho
          **kwargs):
     """``(env, params)`` for a registered environment; unknown names list the valid ones. ``num_envs``,
     ``obs_mode`` and ``horizon`` left ``None`` take the factory's defaults; the rest goes to the factory
-    (the tasks': ``bank_size``, ``cache_dir``, ``backend``, ``overrides``, ``verbose``). One-line
+    (the tasks': ``bank_size``, ``cache_dir``, ``backend``, ``overrides``, ``verbose``, ``sim_kernel``). One-line
     ValueError for an unknown name, a horizon below 1 or an obs_mode the env does not have."""
     check_name(name)
     if horizon is not None and horizon < 1:

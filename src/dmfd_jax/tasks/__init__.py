@@ -15,10 +15,11 @@ implementation         environments                        reference (SoftGym/DM
 =====================  ==================================  ==========================
 
 ``make_from_spec(spec, num_envs=1, obs_mode="state", horizon=None, bank_size=None, cache_dir=None,
-backend="warp", overrides=None)`` returns ``(env, params)``: a :class:`~.base.TaskEnv` and its
-:class:`~.base.EnvParams` (the initial-state bank, the RSI demos once attached, reward scale and
-RSI probability). ``horizon`` defaults to the spec's (75; the reference code's cloth tasks use
-100). ``overrides`` replaces spec fields by dotted name, e.g. ``{"object.resolution": 16}``.
+backend="warp", overrides=None, verbose=False, sim_kernel="passes")`` returns ``(env, params)``: a
+:class:`~.base.TaskEnv` and its :class:`~.base.EnvParams` (the initial-state bank, the RSI demos once
+attached, reward scale and RSI probability). ``horizon`` defaults to the spec's (75; the reference code's
+cloth tasks use 100). ``overrides`` replaces spec fields by dotted name, e.g. ``{"object.resolution": 16}``;
+``sim_kernel`` (sim.defaults.SIM_KERNELS) is how Warp runs the env's simulator steps.
 """
 
 from __future__ import annotations
@@ -121,14 +122,15 @@ def make_task(spec: TaskSpec) -> Task:
 
 def make_from_spec(spec: TaskSpec, num_envs: int = 1, obs_mode: str = "state", horizon: int | None = None,
              bank_size: int | None = None, cache_dir=None, backend: str = "warp", overrides=None,
-             verbose: bool = False):
-    """(env, params) for a spec; the bank is loaded from the cache or generated there."""
+             verbose: bool = False, sim_kernel: str = "passes"):
+    """(env, params) for a spec; the bank is loaded from the cache or generated there (with the task's own
+    simulator settings: ``sim_kernel``, how Warp runs the env's steps, gives the same states)."""
     if isinstance(spec, str):
         spec = get_spec(spec)
     spec = override(spec, overrides or {})
     task = make_task(spec)
     env = TaskEnv(task=task, num_envs=int(num_envs), obs_mode=obs_mode,
-                  horizon=int(spec.horizon if horizon is None else horizon), backend=backend)
+                  horizon=int(spec.horizon if horizon is None else horizon), backend=backend, sim_kernel=sim_kernel)
     bank = _bank.load_or_generate(task, bank_size, cache_dir, backend=backend, verbose=verbose)
     params = EnvParams(bank=bank, demos=None, reward_scale=jnp.float32(spec.reward_scale),
                        rsi_prob=jnp.float32(spec.rsi_prob[obs_mode]))

@@ -334,7 +334,7 @@ class TaskEnv:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.backend not in sim.BACKENDS:
             raise ValueError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
-        self.step_config  # noqa: B018 - an unknown kernel, or one the task's solver lacks, fails here
+        with_kernel(self.task.sim_config, self.sim_kernel)  # an unknown kernel, or one the solver lacks, fails here
 
     # -- sizes --------------------------------------------------------------------------------
     @property

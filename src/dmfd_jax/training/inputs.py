@@ -70,13 +70,12 @@ def make_env(name: str, num_envs: int, obs_mode: str, horizon: int | None = None
     ``sim_kernel`` (TrainConfig.sim_kernel) is how a task's simulator runs (the probe envs have none)."""
     overrides = check_env_overrides(name, overrides)  # the config's one check: a test env, a bad item
     kwargs = {"overrides": parse_overrides(overrides)} if overrides else {}
+    if sim_kernel != "passes":
+        if name in PROBE_ENVS:
+            raise ValueError(f"env {name!r} has no simulator: sim_kernel must stay 'passes', got {sim_kernel!r}")
+        kwargs["sim_kernel"] = sim_kernel
     try:
-        env, params = env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon, **kwargs)
-        if sim_kernel != "passes":
-            if not hasattr(env, "sim_kernel"):
-                raise ValueError(f"env {name!r} has no simulator: sim_kernel must stay 'passes', got {sim_kernel!r}")
-            env = dataclasses.replace(env, sim_kernel=sim_kernel)
-        return env, params
+        return env_lib.make(name, num_envs=num_envs, obs_mode=obs_mode, horizon=horizon, **kwargs)
     except ValueError as err:
         msg = str(err).splitlines()[0] if str(err) else repr(err)
         raise ValueError(msg) from err
