@@ -14,6 +14,11 @@ two top corners, the drop of its top edge's midpoint below them after ``--hang-s
 (``scripted.hang_measures``: the drop below the corner particles grows like log(resolution) for any
 converged solver, since a point-held membrane is singular there). ``--hang-damping`` and
 ``--hang-sleep 0`` let the cloth settle to its equilibrium instead of measuring a snapshot of its swing.
+``--measures cantilever`` is the fabric cantilever test (``scripted.cantilever_cloth``): a strip clamped along one
+edge with ``--cantilever-overhang`` m sticking out, settled (damped, no sleep), its free edge's droop and the
+standard's bending length, at every resolution and each PBD bend stiffness of ``--bends`` (the reference grid at
+the task's 1.0 only): which bend stiffness gives a grid the reference grid's bending. ``--bends`` sets the
+non-reference grids' bend stiffness in the fold too.
 XPBD runs at ``sim.defaults``' substeps and iterations for each resolution (``--xpbd-sweep``) whatever
 ``--iterations`` says.
 
@@ -22,6 +27,8 @@ XPBD runs at ``sim.defaults``' substeps and iterations for each resolution (``--
     python experiments/resolution_study.py --solvers pbd xpbd --resolutions 40 --iterations 10 --measures fold hang
     python experiments/resolution_study.py --solvers xpbd pbd --resolutions 40 60 --iterations 10 --measures hang \
         --hang-steps 24 --hang-damping 10 --hang-sleep 0 --out experiments/results/resolution_hang_gs_cpu.json
+    python experiments/resolution_study.py --resolutions 40 60 --iterations 10 --measures cantilever fold \
+        --bends 1.0 0.1 0.02 --out /tmp/bend.json
 
 Writes JSON records, each stamped with the commit and the command, to
 experiments/results/resolution_study_<device>.json.
@@ -31,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import time
 from pathlib import Path
@@ -48,6 +56,10 @@ SIDE = 0.74375  # 120 particles at 0.00625 m
 TABLE = ((0.0, 0.0, 0.0), (0.8, 0.1, 0.8))
 GRASP_OFFSET = 0.056  # picker centre above the particle: on the sphere's surface
 PEAK = 0.28           # height of the carried corner over its start at mid-fold (m); picker stays <= 0.45
+STRETCH_SHEAR = (0.8, 0.9)  # the reference FleX stiffness (sim.cloth_model's default); --bends sets the third
+# the cantilever strip: clamped over two spacings of the 40 grid (so its +-2 bend constraints are clamped too),
+# wide enough that its middle row is no edge
+CLAMP, STRIP_WIDTH = 0.04, 0.08
 
 
 def fold_plan(q: np.ndarray, n: int, cfg: sim.SimConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -95,13 +107,27 @@ def run_hang(n: int, cfg: sim.SimConfig, steps: int, top: float = 1.0, clip: flo
             "seconds": round(time.perf_counter() - t0, 2)}
 
 
+def run_cantilever(n: int, cfg: sim.SimConfig, overhang: float, steps: int, bend: float = 1.0) -> dict:
+    """The n x n cloth's cantilever strip (``scripted.cantilever_cloth``: clamped over CLAMP m, STRIP_WIDTH m wide)
+    at PBD bend stiffness ``bend``, after ``steps`` env steps: scripted.cantilever_measures and the wall time."""
+    model, state, shape = scripted.cantilever_cloth(n, SIDE, overhang, CLAMP, STRIP_WIDTH,
+                                                    stiffness=(*STRETCH_SHEAR, bend))
+    t0 = time.perf_counter()
+    final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
+    qf = np.asarray(jax.block_until_ready(final.particle_q))[0]
+    return {**scripted.cantilever_measures(np.asarray(state.particle_q)[0], qf, shape),
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
 def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | None = None,
-             solver: str = "pbd", sweep: str = "gauss_seidel", self_collision: bool = True) -> tuple[np.ndarray, float]:
+             solver: str = "pbd", sweep: str = "gauss_seidel", self_collision: bool = True,
+             bend: float = 1.0) -> tuple[np.ndarray, float]:
     """Final positions of the four grid corners [4, 3] and the wall time. ``self_radius``
-    None: the grid spacing (the default of :func:`sim.cloth_model`)."""
+    None: the grid spacing (the default of :func:`sim.cloth_model`); ``bend``: the PBD bend stiffness."""
     s = sim.spacing_for(SIDE, n)
     model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
-                            picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0))
+                            picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0),
+                            stiffness=(*STRETCH_SHEAR, bend))
     cfg = solver_config(solver, iterations, substeps, n, sweep, self_collision)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
     picker, acts = fold_plan(q[0], n, cfg)
@@ -134,7 +160,12 @@ def main(argv=None) -> int:
     ap.add_argument("--self-radius", type=float, default=None,
                     help="self-collision distance (m) at every resolution; default: each grid's spacing")
     ap.add_argument("--solvers", nargs="+", default=["pbd"], choices=sim.SOLVERS)
-    ap.add_argument("--measures", nargs="+", default=["fold"], choices=("fold", "hang"))
+    ap.add_argument("--measures", nargs="+", default=["fold"], choices=("fold", "hang", "cantilever"))
+    ap.add_argument("--bends", nargs="+", type=float, default=[1.0],
+                    help="PBD bend stiffness of the grids other than the reference (the fold and the cantilever)")
+    ap.add_argument("--cantilever-overhang", type=float, default=0.11,
+                    help="free length of the cantilever strip (m): the diagonal experts' flap beyond their grasp")
+    ap.add_argument("--cantilever-steps", type=int, default=40, help="env steps the strip settles (damped, no sleep)")
     ap.add_argument("--hang-steps", type=int, default=12, help="env steps of the hanging cloth (0.08 s each)")
     ap.add_argument("--hang-damping", type=float, default=None,
                     help="viscous damping (1/s) of the hanging cloth; default: the solver's. More damping settles "
@@ -176,10 +207,11 @@ def main(argv=None) -> int:
                         "reference": True, "corners": ref.tolist(), "seconds": round(t_ref, 2)})
         print(f"{'solver':>6s} {'res':>4s} {'passes':>6s} {'vs':>5s} {'mean corner err (cm)':>21s} {'max (cm)':>9s}")
         for n in args.resolutions:
-            for it in (args.iterations if solver == "pbd" else [config(solver, n, 0).iterations]):
+            for it, bend in itertools.product(args.iterations if solver == "pbd" else [config(solver, n, 0).iterations],
+                                              args.bends if solver == "pbd" else [1.0]):
                 cfg = config(solver, n, it)
                 corners, t = run_fold(n, it, self_radius=args.self_radius, solver=solver, sweep=sweep,
-                                     self_collision=self_on)
+                                     self_collision=self_on, bend=bend)
                 against = [solver] + (["pbd"] if solver != "pbd" and "pbd" in refs else [])
                 for vs in against:
                     ref_corners, vs_cfg = refs[vs]
@@ -187,12 +219,12 @@ def main(argv=None) -> int:
                     records.append({**stamp, "measure": "fold", **solver_fields(solver, cfg), "resolution": n,
                                     "reference_solver": vs, "reference_resolution": args.reference,
                                     "reference_iterations": vs_cfg.iterations, "reference_substeps": vs_cfg.substeps,
-                                    "self_radius": args.self_radius,
+                                    "self_radius": args.self_radius, "bend": bend,
                                     "mean_corner_error_m": float(err.mean()), "max_corner_error_m": float(err.max()),
                                     "corners": corners.tolist(), "reference_corners": ref_corners.tolist(),
                                     "seconds": round(t, 2)})
-                    print(f"{solver:>6s} {n:4d} {it:6d} {vs:>5s} {100 * err.mean():21.2f} {100 * err.max():9.2f}",
-                          flush=True)
+                    print(f"{solver:>6s} {n:4d} {it:6d} {vs:>5s} {100 * err.mean():21.2f} {100 * err.max():9.2f}"
+                          f" (bend {bend})", flush=True)
     for solver in args.solvers if "hang" in args.measures else []:
         for clip in args.hang_clips:
             for n in sorted(set(args.resolutions) | {args.reference}):
@@ -208,6 +240,20 @@ def main(argv=None) -> int:
                 print(f"hang {solver} {n}x{n} clip {clip} m ({cfg.substeps} substeps x {cfg.iterations} passes): "
                       f"top edge sags {100 * r['top_sag_m']:.3f} cm ({100 * r['inner_sag_m']:.3f} cm below its "
                       f"inner points), bottom edge drops {100 * r['bottom_drop_m']:.3f} cm ({r['seconds']:.0f} s)",
+                      flush=True)
+    for solver in args.solvers if "cantilever" in args.measures else []:
+        for n in sorted(set(args.resolutions) | {args.reference}):
+            cfg = config(solver, n, args.reference_iterations if n >= args.reference else args.iterations[0])
+            # damped and never asleep: the strip's equilibrium, not a snapshot of its swing
+            cfg = dataclasses.replace(cfg, damping=10.0, sleep_speed=0.0)
+            for bend in [1.0] if n >= args.reference or solver != "pbd" else args.bends:
+                r = run_cantilever(n, cfg, args.cantilever_overhang, args.cantilever_steps, bend)
+                records.append({**stamp, "measure": "cantilever", **solver_fields(solver, cfg), "resolution": n,
+                                "bend": bend, "env_steps": args.cantilever_steps, "damping": cfg.damping,
+                                "clamp_m": CLAMP, "width_m": STRIP_WIDTH, **r})
+                print(f"cantilever {solver} {n}x{n} bend {bend} ({cfg.substeps} substeps x {cfg.iterations} passes): "
+                      f"{100 * r['overhang_m']:.2f} cm overhang drops {100 * r['tip_drop_m']:.2f} cm, chord "
+                      f"{r['chord_angle_deg']:.1f} deg, bending length {100 * r['bending_length_m']:.2f} cm",
                       flush=True)
     print(f"wrote {out}")
     return 0

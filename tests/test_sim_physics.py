@@ -156,3 +156,47 @@ def test_stencil_rest_lengths():
     rope, _ = scenes.rope()
     assert float(rope.rest[0, 0]) == pytest.approx(0.5 / 40 * 1.075, rel=1e-6)
     assert float(rope.rest[0, 8]) == pytest.approx(0.5 / 40 * 2 * 1.075, rel=1e-6)
+
+
+def _rotated_strip(theta: float):
+    """A cantilever strip's start and its free part turned rigidly theta down about the clamp's edge."""
+    model, state, shape = scripted.cantilever_cloth(10, 0.45, overhang=0.1, clamp=0.1, width=0.1)
+    ny, nx, kc = shape
+    q0 = np.asarray(state.particle_q)[0].reshape(ny, nx, 3)
+    x0 = q0[0, kc, 0]
+    qf = q0.copy()
+    arm = q0[:, kc:, 0] - x0
+    qf[:, kc:, 0] = x0 + arm * np.cos(theta)
+    qf[:, kc:, 1] = q0[:, kc:, 1] - arm * np.sin(theta)
+    return q0.reshape(-1, 3), qf.reshape(-1, 3), shape, float(arm[0, -1])
+
+
+def test_cantilever_measures_match_the_standards_fixed_angle_rule():
+    # ASTM D1388's fixed-angle instrument reads the bending length as half the overhang at a 41.5 degree chord
+    # (c = L / 2, the standard's rounding of its own formula, which gives 0.509 L there)
+    q0, qf, shape, length = _rotated_strip(np.radians(41.5))
+    m = scripted.cantilever_measures(q0, qf, shape)
+    assert m["overhang_m"] == pytest.approx(length, rel=1e-6)
+    assert m["chord_angle_deg"] == pytest.approx(41.5, abs=1e-3)
+    assert m["tip_drop_m"] == pytest.approx(length * np.sin(np.radians(41.5)), rel=1e-5)
+    assert m["bending_length_m"] == pytest.approx(0.5 * length, rel=0.02)
+    # a strip that has not drooped has no finite bending length to report; one that swung past vertical none at all
+    flat = scripted.cantilever_measures(q0, q0, shape)
+    assert flat["chord_angle_deg"] == 0.0 and np.isnan(flat["bending_length_m"])
+    assert np.isnan(scripted.cantilever_measures(q0, _rotated_strip(np.radians(100))[1], shape)["bending_length_m"])
+
+
+def test_cantilever_droops_less_with_stiffer_bending_and_the_clamp_holds():
+    cfg = dataclasses.replace(sim.CLOTH_CONFIG, damping=10.0, sleep_speed=0.0)
+    lengths = []
+    for bend in (1.0, 0.02):
+        model, state, shape = scripted.cantilever_cloth(20, 0.5, overhang=0.1, clamp=0.06, width=0.08,
+                                                        stiffness=(0.8, 0.9, bend))
+        final, _ = sim.rollout(model, state, jnp.zeros((30, 1, 1, 4)), cfg)
+        q0, qf = np.asarray(state.particle_q)[0], np.asarray(final.particle_q)[0]
+        clamped = np.asarray(state.inv_mass)[0] == 0
+        np.testing.assert_array_equal(qf[clamped], q0[clamped])
+        m = scripted.cantilever_measures(q0, qf, shape)
+        assert 0.0 < m["chord_angle_deg"] < 90.0, m
+        lengths.append(m["bending_length_m"])
+    assert lengths[0] > 1.2 * lengths[1], lengths

@@ -1,5 +1,5 @@
-"""Open-loop picker motions for tests, studies and demos (not task experts), and the hanging-cloth
-scene that the resolution tests and study share.
+"""Open-loop picker motions for tests, studies and demos (not task experts), and the hanging-cloth and
+cantilever scenes that the resolution tests and study share.
 
 A grasped particle moves exactly with its picker, so a waypoint path for the particle is a
 picker path: action = displacement / (steps_per_action x picker_speed), clipped to [-1, 1].
@@ -106,3 +106,49 @@ def hang_measures(q0: np.ndarray, qf: np.ndarray, n: int, inner: float = HANG_IN
             "inner_sag_m": float(_row_height(qf[0], inner) - qf[0, mid, 1].mean()),
             "bottom_drop_m": float(q0[-1, mid, 1].mean() - qf[-1, mid, 1].mean())}
 
+
+
+def cantilever_cloth(n: int, side: float, overhang: float, clamp: float, width: float, height: float = 0.5,
+                     stiffness=(0.8, 0.9, 1.0)) -> tuple[Model, SimState, tuple[int, int, int]]:
+    """A flat strip of the cloth of n x n particles over ``side`` (its spacing), clamped along one edge and
+    sticking out ``overhang`` m beyond the clamp, ``height`` m over the ground; the picker is parked out of reach.
+    ``stiffness``: PBD (stretch, shear, bend) as :func:`cloth_model`. Returns the model, the state and the strip's
+    (rows, columns, last clamped column).
+
+    The fabric cantilever test (ASTM D1388): the droop of a strip's free edge under its own weight measures its
+    bending stiffness alone, which PBD's bend constraints set per grid hinge, so it shows how the material depends
+    on the grid. The clamp pins every particle within ``clamp`` m of the strip's back edge (keep it at least two
+    spacings of the coarsest grid compared, so the +-2 bend constraints are clamped too); ``width`` (m, across the
+    strip) only needs to be wide enough that the middle row is not an edge. The overhang is rounded to the grid:
+    :func:`cantilever_measures` reports the one simulated."""
+    s = spacing_for(side, n)
+    kc = int(round(clamp / s))
+    nx = kc + 1 + int(round(overhang / s))
+    ny = int(round(width / s)) + 1
+    model = cloth_model(1, nx, ny, spacing_x=s, spacing_z=s, stiffness=stiffness)
+    q = flat_grid_positions(nx, ny, s, s, height=height).reshape(1, ny, nx, 3)
+    w = np.ones((1, ny, nx), np.float32)
+    w[0, :, :kc + 1] = 0.0
+    return model, make_state(q.reshape(1, -1, 3), np.array([[[2.0, 2.0, 2.0]]], np.float32),
+                             inv_mass=w.reshape(1, -1)), (ny, nx, kc)
+
+
+def cantilever_measures(q0: np.ndarray, qf: np.ndarray, shape: tuple[int, int, int]) -> dict[str, float]:
+    """Droop of a :func:`cantilever_cloth` of ``shape`` (its rows, columns, last clamped column) from its start
+    ``q0`` to ``qf`` (positions [rows * columns, 3]), in m and degrees,
+    on the strip's middle row(s): ``overhang_m`` the free length simulated, ``tip_drop_m`` the free edge's drop,
+    ``tip_reach_m`` its horizontal distance from the clamp's edge, ``chord_angle_deg`` the angle below horizontal of
+    the line from the clamp's edge to the tip, and ``bending_length_m`` the standard's
+    c = L (cos(theta / 2) / (8 tan theta))^(1/3) (L the overhang, theta the chord angle), a length that grows with
+    the bending stiffness (c^3 = B / w, w the weight per area) and does not depend on L for a uniform strip."""
+    ny, nx, kc = shape
+    q0 = np.asarray(q0).reshape(ny, nx, 3)[middle(ny)]
+    qf = np.asarray(qf).reshape(ny, nx, 3)[middle(ny)]
+    length = float(np.mean(q0[:, -1, 0] - q0[:, kc, 0]))
+    drop = float(np.mean(q0[:, -1, 1] - qf[:, -1, 1]))
+    reach = float(np.mean(qf[:, -1, 0] - qf[:, kc, 0]))
+    theta = float(np.arctan2(drop, reach))
+    # a strip that swung past the vertical (theta > 90 degrees, unsettled) has no bending length
+    bend = length * (np.cos(theta / 2) / (8 * np.tan(theta))) ** (1 / 3) if 0 < theta < np.pi / 2 else float("nan")
+    return {"overhang_m": length, "tip_drop_m": drop, "tip_reach_m": reach,
+            "chord_angle_deg": float(np.degrees(theta)), "bending_length_m": float(bend)}
