@@ -15,7 +15,7 @@ lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? $*]" | cut -c1-160; }
 part=${1:-sim}
 if [[ $part == sim ]]; then
   # -rs lists skips: the gpu-marked tests must show as passed, not skipped
-  lim 110 python3 -m pytest -q -rs -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py \
+  lim 110 python3 -m pytest -q -o addopts= -rs -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py \
     tests/test_sim_physics.py tests/test_render.py > "$OUT/tests_gpu.txt" 2>&1; tail -n 8 "$OUT/tests_gpu.txt"
   lim 170 python3 experiments/bench_sim.py --out "$OUT/bench_sim.json" > "$OUT/bench_sim.txt" 2>&1; cat "$OUT/bench_sim.txt"
   for m in none jax warp warp_staged; do

@@ -14,21 +14,22 @@ if [[ -d .devwarp/py ]]; then
   for w in .devwarp/py/*.whl; do python3 -m zipfile -e "$w" /tmp/site >/dev/null; done
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-# every section under its own limit (seconds), so one slow part cannot eat a 10-minute command
+# every section under its own limit (seconds), so one slow part cannot eat a 10-minute command. The pytest calls
+# clear the project's addopts ("-q"): a second -q hides the "N passed" line that pick_kernel.py reads
 T=${SECTION_LIMIT:-240}
 python3() { timeout "$T" /usr/bin/env python3 "$@"; }
 for what in "${@:-all}"; do
   if [[ $what == tests || $what == all ]]; then
-    python3 -m pytest -q -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py tests/test_sim_physics.py \
+    python3 -m pytest -q -o addopts= -p no:cacheprovider tests/test_sim_parity.py tests/test_sim_api.py tests/test_sim_physics.py \
       tests/test_render.py 2>&1 | tail -n 25 | tee "$OUT/tests_gpu.txt"
   fi
   if [[ $what == grid ]]; then
-    python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py 2>&1 | tail -n 15 | tee "$OUT/tests_gpu.txt"
+    python3 -m pytest -q -o addopts= -p no:cacheprovider -m gpu tests/test_sim_parity.py 2>&1 | tail -n 15 | tee "$OUT/tests_gpu.txt"
     python3 experiments/bench_sim.py --tasks cloth cloth_reference rope --grid-blocks 0 256 --substep-blocks 0 256 \
       --out "$OUT/bench_sim_gpu.json" 2>&1 | tee "$OUT/bench_sim.txt"
   fi
   if [[ $what == shared ]]; then  # the fused kernel, positions in global or shared memory (SimConfig.substep_shared)
-    python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_sim_parity.py -k fused 2>&1 | tail -n 5 | tee "$OUT/tests_gpu.txt"
+    python3 -m pytest -q -o addopts= -p no:cacheprovider -m gpu tests/test_sim_parity.py -k fused 2>&1 | tail -n 5 | tee "$OUT/tests_gpu.txt"
     # Warp alone first (its B = 1 rows decide the kernel below, written after each record), then the twin
     # beside it at B = 1024 in a second process
     python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 64 1024 4096 --grid-blocks 256 \
