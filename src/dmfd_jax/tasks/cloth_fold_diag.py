@@ -109,7 +109,7 @@ class DiagonalPlan(FoldPlan):
     col_inset: int = 0                        # the grasped particle's column
     approach: tuple = (-0.037, 0.043, 0.022)
     drop_gap: float = 1.0                     # end height over the mirror particle, x default grid's self radius
-    crease: float = 0.0                       # end short of the mirror particle, grid spacings
+    crease: float = 0.0                       # end short of (< 0: past) the mirror particle, default-grid spacings
     speed: float = 0.035
     hover: float = 0.2
 
@@ -263,10 +263,11 @@ class ClothFoldDiagonal(Task):
             offset = env_state.sim.picker_q - qg
             # counted on the default grid (the 120 grid's radius is a third of it: it released from a third as high)
             gap = plan.drop_gap * default_grid_scale(nx) * env_state.model.self_radius[:, None, None]
-            # short of the mirror particle by the cloth the crease takes up (see ClothFold.expert)
+            # short of the mirror particle by the cloth the crease takes up (see ClothFold.expert), or past it
+            # (crease < 0); counted in default-grid spacings like inset and drop_gap, the same length at every grid
             span = (qm - qg).at[..., 1].set(0.0)
             unit = span / jnp.maximum(jnp.linalg.norm(span, axis=-1, keepdims=True), 1e-6)
-            back = plan.crease * env_state.model.rest[:, None, 0:1] * unit
+            back = plan.crease * default_grid_scale(nx) * env_state.model.rest[:, None, 0:1] * unit
             return qm - back + offset + jnp.asarray([0.0, 1.0, 0.0]) * gap
 
         return fold_expert(env, grasp_fn, target_fn, plan)
