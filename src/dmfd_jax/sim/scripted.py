@@ -107,7 +107,6 @@ def hang_measures(q0: np.ndarray, qf: np.ndarray, n: int, inner: float = HANG_IN
             "bottom_drop_m": float(q0[-1, mid, 1].mean() - qf[-1, mid, 1].mean())}
 
 
-
 def cantilever_cloth(n: int, side: float, overhang: float, clamp: float, width: float, height: float = 0.5,
                      stiffness=(0.8, 0.9, 1.0)) -> tuple[Model, SimState, tuple[int, int, int]]:
     """A flat strip of the cloth of n x n particles over ``side`` (its spacing), clamped along one edge and
@@ -140,7 +139,8 @@ def cantilever_measures(q0: np.ndarray, qf: np.ndarray, shape: tuple[int, int, i
     ``tip_reach_m`` its horizontal distance from the clamp's edge, ``chord_angle_deg`` the angle below horizontal of
     the line from the clamp's edge to the tip, and ``bending_length_m`` the standard's
     c = L (cos(theta / 2) / (8 tan theta))^(1/3) (L the overhang, theta the chord angle), a length that grows with
-    the bending stiffness (c^3 = B / w, w the weight per area) and does not depend on L for a uniform strip."""
+    the bending stiffness (c^3 = B / w, w the weight per area) and does not depend on L for a uniform strip; NaN for
+    a strip that has not drooped or has swung past the vertical (theta 0 or over 90 degrees: not settled)."""
     ny, nx, kc = shape
     q0 = np.asarray(q0).reshape(ny, nx, 3)[middle(ny)]
     qf = np.asarray(qf).reshape(ny, nx, 3)[middle(ny)]
@@ -148,7 +148,6 @@ def cantilever_measures(q0: np.ndarray, qf: np.ndarray, shape: tuple[int, int, i
     drop = float(np.mean(q0[:, -1, 1] - qf[:, -1, 1]))
     reach = float(np.mean(qf[:, -1, 0] - qf[:, kc, 0]))
     theta = float(np.arctan2(drop, reach))
-    # a strip that swung past the vertical (theta > 90 degrees, unsettled) has no bending length
     bend = length * (np.cos(theta / 2) / (8 * np.tan(theta))) ** (1 / 3) if 0 < theta < np.pi / 2 else float("nan")
     return {"overhang_m": length, "tip_drop_m": drop, "tip_reach_m": reach,
             "chord_angle_deg": float(np.degrees(theta)), "bending_length_m": float(bend)}
