@@ -177,6 +177,33 @@ def test_diagonal_expert_aims_at_the_same_point_of_the_cloth_at_every_resolution
         assert abs(cfd.default_grid_scale(n) * where[n][1] - where[40][1]) < 1e-9, n
 
 
+def test_diagonal_plan_crease_is_the_same_length_at_every_grid(cache):
+    """``crease`` counts default-grid spacings, as ``inset`` and ``drop_gap`` do: a plan ends the same distance
+    short of its mirror particle on a coarse and a fine grid (counted in the grid's own spacings, it was twice as
+    far on the 14 grid as on the 27 one). The end is where the picker stays after the release (it rises straight):
+    two creases' ends lie their difference in default-grid spacings apart."""
+    import dataclasses
+
+    from dmfd_jax.tasks import cloth_fold_diag as cfd
+
+    base = get_spec("cloth_fold_diag")
+    spacing40 = make_task(spec.override(base, {"object.resolution": 40})).spacing
+    for n in (14, 27):
+        ends = []
+        for crease in (2.0, 4.0):  # both ends inside the picker's bounds (crease 0 is clipped on the 27 grid)
+            e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, bank_size=1, cache_dir=cache,
+                                      overrides={"object.resolution": n})
+            expert = e.task.expert(e, dataclasses.replace(cfd.UNPINNED_PLAN, crease=crease))
+            state, _ = e.reset(jax.random.key(0), params)
+            es = expert.init(state, params)
+            step = jax.jit(lambda k, s, a, e=e, params=params: e.step(k, s, a, params))
+            for t in range(e.horizon):
+                es, action = expert.act(jax.random.key(t), es, state, params)
+                state, _ = step(jax.random.key(t), state, action)
+            ends.append(np.asarray(state.sim.picker_q)[0, 0, [0, 2]])
+        assert np.linalg.norm(ends[1] - ends[0]) == pytest.approx(2 * spacing40, rel=0.02), n
+
+
 # ------------------------------------------------------------------------------------------
 # Specs
 # ------------------------------------------------------------------------------------------
