@@ -56,7 +56,6 @@ SIDE = 0.74375  # 120 particles at 0.00625 m
 TABLE = ((0.0, 0.0, 0.0), (0.8, 0.1, 0.8))
 GRASP_OFFSET = 0.056  # picker centre above the particle: on the sphere's surface
 PEAK = 0.28           # height of the carried corner over its start at mid-fold (m); picker stays <= 0.45
-STRETCH_SHEAR = (0.8, 0.9)  # the reference FleX stiffness (sim.cloth_model's default); --bends sets the third
 # the cantilever strip: clamped over two spacings of the 40 grid (so its +-2 bend constraints are clamped too),
 # wide enough that its middle row is no edge
 CLAMP, STRIP_WIDTH = 0.04, 0.08
@@ -111,7 +110,7 @@ def run_cantilever(n: int, cfg: sim.SimConfig, overhang: float, steps: int, bend
     """The n x n cloth's cantilever strip (``scripted.cantilever_cloth``: clamped over CLAMP m, STRIP_WIDTH m wide)
     at PBD bend stiffness ``bend``, after ``steps`` env steps: scripted.cantilever_measures and the wall time."""
     model, state, shape = scripted.cantilever_cloth(n, SIDE, overhang, CLAMP, STRIP_WIDTH,
-                                                    stiffness=(*STRETCH_SHEAR, bend))
+                                                    stiffness=(*sim.REFERENCE_STIFFNESS[:2], bend))
     t0 = time.perf_counter()
     final, _ = sim.rollout(model, state, jnp.zeros((steps, 1, 1, 4)), cfg)
     qf = np.asarray(jax.block_until_ready(final.particle_q))[0]
@@ -127,7 +126,7 @@ def run_fold(n: int, iterations: int, substeps: int = 4, self_radius: float | No
     s = sim.spacing_for(SIDE, n)
     model = sim.cloth_model(1, n, n, spacing_x=s, spacing_z=s, boxes=[TABLE], self_radius=self_radius,
                             picker_low=(-1.0, 0.05, -1.0), picker_high=(1.0, 0.45, 1.0),
-                            stiffness=(*STRETCH_SHEAR, bend))
+                            stiffness=(*sim.REFERENCE_STIFFNESS[:2], bend))
     cfg = solver_config(solver, iterations, substeps, n, sweep, self_collision)
     q = sim.flat_grid_positions(n, n, s, s, height=0.1 + 0.005)
     picker, acts = fold_plan(q[0], n, cfg)

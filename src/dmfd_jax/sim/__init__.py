@@ -12,7 +12,16 @@ default) or their pure-JAX twin ("jax"); both are jit-compatible (:mod:`.solver`
 
 from __future__ import annotations
 
-from .model import STENCIL, Model, cloth_model, flat_grid_positions, reference_count, rope_model, spacing_for
+from .model import (
+    REFERENCE_STIFFNESS,
+    STENCIL,
+    Model,
+    cloth_model,
+    flat_grid_positions,
+    reference_count,
+    rope_model,
+    spacing_for,
+)
 from .solver import BACKEND_STEPS, BACKENDS, rollout, sanitize_action, step, step_jit, validate
 from .state import (
     CLOTH_CONFIG,
@@ -27,8 +36,8 @@ from .state import (
 )
 
 __all__ = [
-    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "SOLVERS", "BACKEND_STEPS", "STENCIL", "Control", "Model",
-    "SimConfig", "SimState",
+    "BACKENDS", "CLOTH_CONFIG", "ROPE_CONFIG", "SOLVERS", "BACKEND_STEPS", "REFERENCE_STIFFNESS", "STENCIL",
+    "Control", "Model", "SimConfig", "SimState",
     "as_control", "cloth_model", "flat_grid_positions", "make_state", "pin_inside_box", "reference_count",
     "rope_model", "rollout", "sanitize_action", "spacing_for", "step", "step_jit", "validate",
 ]

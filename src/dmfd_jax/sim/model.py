@@ -126,13 +126,17 @@ def _boxes(boxes, n: int):
     return jnp.asarray(c), jnp.asarray(h)
 
 
+# the reference scene's FleX ClothStiff in PBD units, (stretch, shear, bend)
+REFERENCE_STIFFNESS = (0.8, 0.9, 1.0)
+
+
 def cloth_model(
     num_envs: int,
     nx: int,
     ny: int,
     spacing_x=0.00625,
     spacing_z=0.00625,
-    stiffness=(0.8, 0.9, 1.0),
+    stiffness=REFERENCE_STIFFNESS,
     contact_radius: float = 0.005,
     self_radius=None,
     boxes=None,

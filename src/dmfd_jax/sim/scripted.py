@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import Model, cloth_model, flat_grid_positions, spacing_for
+from .model import REFERENCE_STIFFNESS, Model, cloth_model, flat_grid_positions, spacing_for
 from .state import SimConfig, SimState, make_state
 
 
@@ -108,7 +108,7 @@ def hang_measures(q0: np.ndarray, qf: np.ndarray, n: int, inner: float = HANG_IN
 
 
 def cantilever_cloth(n: int, side: float, overhang: float, clamp: float, width: float, height: float = 0.5,
-                     stiffness=(0.8, 0.9, 1.0)) -> tuple[Model, SimState, tuple[int, int, int]]:
+                     stiffness=REFERENCE_STIFFNESS) -> tuple[Model, SimState, tuple[int, int, int]]:
     """A flat strip of the cloth of n x n particles over ``side`` (its spacing), clamped along one edge and
     sticking out ``overhang`` m beyond the clamp, ``height`` m over the ground; the picker is parked out of reach.
     ``stiffness``: PBD (stretch, shear, bend) as :func:`cloth_model`. Returns the model, the state and the strip's
