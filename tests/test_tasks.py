@@ -189,14 +189,14 @@ def test_diagonal_plan_crease_is_the_same_length_at_every_grid(cache):
     base = get_spec("cloth_fold_diag")
     spacing40 = make_task(spec.override(base, {"object.resolution": 40})).spacing
     for n in (14, 27):
+        e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, bank_size=1, cache_dir=cache,
+                                  overrides={"object.resolution": n})
+        step = jax.jit(lambda k, s, a, e=e, params=params: e.step(k, s, a, params))
         ends = []
         for crease in (2.0, 4.0):  # both ends inside the picker's bounds (crease 0 is clipped on the 27 grid)
-            e, params = dmfd_env.make("cloth_fold_diag", num_envs=1, bank_size=1, cache_dir=cache,
-                                      overrides={"object.resolution": n})
             expert = e.task.expert(e, dataclasses.replace(cfd.UNPINNED_PLAN, crease=crease))
             state, _ = e.reset(jax.random.key(0), params)
             es = expert.init(state, params)
-            step = jax.jit(lambda k, s, a, e=e, params=params: e.step(k, s, a, params))
             for t in range(e.horizon):
                 es, action = expert.act(jax.random.key(t), es, state, params)
                 state, _ = step(jax.random.key(t), state, action)
