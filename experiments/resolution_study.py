@@ -179,6 +179,8 @@ def main(argv=None) -> int:
                     help="off: the fold without cloth self-collision, to tell its share of a fold's error")
     ap.add_argument("--out", type=str, default=None)
     args = ap.parse_args(argv)
+    if not all(0.0 <= b <= 1.0 for b in args.bends):
+        ap.error(f"--bends: PBD stiffness must be in [0, 1], got {args.bends}")
     device = provenance.device_name()
     stamp = {"device": device, "commit": provenance.commit(), "command": provenance.command(argv)}
     out = Path(args.out) if args.out else Path(__file__).parent / "results" / f"resolution_study_{device}.json"

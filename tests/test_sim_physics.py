@@ -186,6 +186,13 @@ def test_cantilever_measures_match_the_standards_fixed_angle_rule():
     assert np.isnan(scripted.cantilever_measures(q0, _rotated_strip(np.radians(100))[1], shape)["bending_length_m"])
 
 
+def test_cantilever_rejects_a_strip_without_overhang_or_width_and_stiffness_outside_pbds_range():
+    for kw in (dict(overhang=0.0), dict(clamp=-0.1), dict(width=0.0), dict(stiffness=(0.8, 0.9, 2.0))):
+        args = {"overhang": 0.1, "clamp": 0.04, "width": 0.08, **kw}
+        with pytest.raises(ValueError, match="cantilever needs|stiffness must be in"):
+            scripted.cantilever_cloth(40, 0.74375, **args)
+
+
 def test_cantilever_droops_less_with_stiffer_bending_and_the_clamp_holds():
     cfg = dataclasses.replace(sim.CLOTH_CONFIG, damping=10.0, sleep_speed=0.0)
     lengths = []
