@@ -3,7 +3,7 @@
 and merges one record per (env, algo, budget) into experiments/results/learning_cpu.json:
 
     {env, algo, budget, seeds, per_seed_final_p_hat, mean, min, wall_s, env_steps, random_p_hat,
-     expert_p_hat, commit, command, device}
+     expert_p_hat, commit, command, device, versions}
 
     python experiments/learning_check.py --envs cloth_fold_diag straighten_rope --algos dmfd
     python experiments/learning_check.py --envs straighten_rope --algos dmfd awac sac_lfd --seeds 3
@@ -81,7 +81,7 @@ def main(argv=None) -> list[dict]:
     import jax
 
     device = jax.devices()[0].platform
-    from dmfd_jax.provenance import commit, merge_record
+    from dmfd_jax.provenance import commit, merge_record, package_versions
 
     stamp = commit()
     done = []
@@ -89,7 +89,7 @@ def main(argv=None) -> list[dict]:
         base = {} if a.no_baselines else baselines(env, eval_episodes(env))
         for algo in a.algos:
             rec = {**run_one(env, algo, a.seeds, a.run_root, a.extra), **base, "commit": stamp, "device": device,
-                   "date": time.strftime("%Y-%m-%d")}
+                   "date": time.strftime("%Y-%m-%d"), "versions": package_versions()}
             print(json.dumps(rec), flush=True)
             # merged just before writing: another learning_check (or an edit) may have changed it since this began
             merge_record(a.out, rec, ("env", "algo", "budget", "seeds"))

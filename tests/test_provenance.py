@@ -10,7 +10,10 @@ from pathlib import Path
 import pytest
 from helpers import load_script
 
+from dmfd_jax import provenance
 from dmfd_jax.provenance import merge_record
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_merge_record_replaces_by_key_and_keeps_the_rest(tmp_path):
@@ -236,3 +239,40 @@ def test_pick_kernel_takes_the_shared_kernel_only_when_its_gpu_tests_passed_and_
     assert mod.pick(rows, "", 1.2)[0] == "passes"  # the tests ran out of time: no summary line
     assert mod.pick([row(0, False, 190.0), row(256, True, 200.0)], ok, 1.2)[0] == "passes"  # not faster enough
     assert mod.pick([row(0, False, 190.0)], ok, 1.2)[0] == "passes"  # the shared timing is missing
+
+
+def _constraints() -> dict:
+    """constraints.txt's pins, {name: version}."""
+    from packaging.requirements import Requirement
+
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            req = Requirement(line)
+            (spec,) = req.specifier
+            assert spec.operator == "==", line
+            pins[req.name] = spec.version
+    return pins
+
+
+def test_constraints_pin_every_numeric_package_within_the_pyproject_ranges():
+    from packaging.requirements import Requirement
+
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    pins = _constraints()
+    assert set(pins) == set(provenance.NUMERIC_PACKAGES)
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    ranges = {Requirement(d).name: Requirement(d).specifier for d in deps}
+    for name, version in pins.items():
+        if name in ranges:  # jaxlib and ml_dtypes come with jax
+            assert ranges[name].contains(version), f"{name}=={version} outside pyproject's {ranges[name]}"
+
+
+def test_the_installed_numeric_packages_are_the_pinned_ones():
+    # make setup installs with -c constraints.txt; the committed CPU results were measured with these versions
+    if sys.version_info < (3, 11):
+        pytest.skip("the pins apply from Python 3.11 (3.10 installs take pyproject's ranges)")
+    assert provenance.package_versions() == _constraints()

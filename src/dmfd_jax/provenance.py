@@ -69,3 +69,21 @@ def merge_record(path, rec: dict, key_fields: tuple[str, ...], sort: bool = Fals
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rows, indent=1) + "\n")
     return rows
+
+
+# The packages whose versions change the numbers (constraints.txt pins them; results records name them).
+NUMERIC_PACKAGES = ("jax", "jaxlib", "warp-lang", "flax", "optax", "chex", "numpy", "ml_dtypes", "orbax-checkpoint")
+
+
+def package_versions(names=NUMERIC_PACKAGES) -> dict:
+    """Installed version of each package (None where it is not installed): what a CPU result is reproducible
+    against, since the same seed gives the same result only within one set of versions."""
+    from importlib import metadata
+
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
