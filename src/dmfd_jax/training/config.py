@@ -192,8 +192,8 @@ _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, dem
 # earlier install, learning_cpu_rope_5seeds.json), without it above AWAC over 3 and 5 seeds (learning_cpu.json
 # and the same file, constraints.txt's versions; the entropy term offline is unmeasured with them). That holds
 # for this budget's short online phase: after a longer one the policy of the entropy-free offline phase scored
-# lower (learning_cpu_rope_online.json, the earlier install). The cloth tasks keep the term (their DMfD rows meet their targets with it;
-# without it they are not measured).
+# lower (learning_cpu_rope_online.json, the earlier install). The cloth tasks keep the term (their DMfD rows meet
+# their targets with it; without it they are not measured).
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=768,
                                               demo_noise=0.2, demo_noise_holding=True, offline_updates=20_000,
                                               offline_entropy_weight=0.0, eval_every=0),
