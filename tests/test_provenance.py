@@ -275,4 +275,6 @@ def test_the_installed_numeric_packages_are_the_pinned_ones():
     # make setup installs with -c constraints.txt; the committed CPU results were measured with these versions
     if sys.version_info < (3, 11):
         pytest.skip("the pins apply from Python 3.11 (3.10 installs take pyproject's ranges)")
-    assert provenance.package_versions() == _constraints()
+    installed, pinned = provenance.package_versions(), _constraints()
+    differ = {k: (installed[k], v) for k, v in pinned.items() if installed[k] != v}
+    assert not differ, f"installed != constraints.txt (run make setup): {differ}"
