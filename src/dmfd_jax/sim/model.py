@@ -157,6 +157,8 @@ def cloth_model(
         raise ValueError(f"a cloth needs at least 3 x 3 particles, got nx={nx}, ny={ny}")
     sx = np.broadcast_to(np.asarray(spacing_x, np.float32), (num_envs,))
     sz = np.broadcast_to(np.asarray(spacing_z, np.float32), (num_envs,))
+    if not all(0.0 <= k <= 1.0 for k in stiffness):  # PBD's per-pass fraction (XPBD reads only which are > 0)
+        raise ValueError(f"PBD stiffness must be in [0, 1], got {tuple(stiffness)}")
     stretch, shear, bend = stiffness
     stiff = np.asarray([[stretch, shear, bend][kind] for _, _, kind in STENCIL], np.float32)
     if self_radius is None:

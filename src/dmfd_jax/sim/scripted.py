@@ -127,8 +127,6 @@ def cantilever_cloth(n: int, side: float, overhang: float, clamp: float, width: 
     if clamp < 0 or nx - 1 - kc < 1 or ny < 3:
         raise ValueError(f"a cantilever needs clamp >= 0, an overhang and a width of at least 1 and 2 spacings "
                          f"({s:.4f} m), got clamp {clamp}, overhang {overhang}, width {width}")
-    if not all(0.0 <= k <= 1.0 for k in stiffness):
-        raise ValueError(f"PBD stiffness must be in [0, 1], got {tuple(stiffness)}")
     model = cloth_model(1, nx, ny, spacing_x=s, spacing_z=s, stiffness=stiffness)
     q = flat_grid_positions(nx, ny, s, s, height=height).reshape(1, ny, nx, 3)
     w = np.ones((1, ny, nx), np.float32)

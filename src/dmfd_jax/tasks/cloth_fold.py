@@ -47,7 +47,7 @@ class ClothFoldObject:
     rotation_deg: float = field("rotation about the vertical ~ U(-r, r) (deg)", 45.0,
                                 check=lambda v: 0 <= v <= 180, why="must be in [0, 180]")
     contact_radius: float = field("particle collision distance (m)", 0.005, **positive)
-    stiffness: Vec3 = field("PBD stiffness (stretch, shear, bend) (reference 0.8, 0.9, 1.0)", (0.8, 0.9, 1.0))
+    stiffness: Vec3 = field("PBD stiffness (stretch, shear, bend) (reference 0.8, 0.9, 1.0)", sim.REFERENCE_STIFFNESS)
     fixation_weight: float = field("weight of the fixation term (reference 1.2)", 1.2, **non_negative)
     settle_steps: int = field("simulator steps to settle each initial state", 16, **positive)
     iterations: int = field("Jacobi passes per substep; 0: sim.defaults.cloth_config's choice", 0,

@@ -78,7 +78,7 @@ class DiagonalObject:
     pin_half: Vec3 = field("pin box half extents (m)", (0.1, 0.04, 0.1))
     pinned: bool = field("pin the particles under the pin box")
     contact_radius: float = field("particle collision distance (m)", 0.005, **positive)
-    stiffness: Vec3 = field("PBD stiffness (stretch, shear, bend)", (0.8, 0.9, 1.0))
+    stiffness: Vec3 = field("PBD stiffness (stretch, shear, bend)", sim.REFERENCE_STIFFNESS)
     settle_steps: int = field("simulator steps to settle the initial state on the table", 16, **positive)
     iterations: int = field("Jacobi passes per substep; 0: sim.defaults.cloth_config's choice", 0,
                             **non_negative)
