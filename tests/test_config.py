@@ -42,7 +42,7 @@ def test_rope_demo_noise_only_while_holding_on_the_cpu_budget():
     assert cloth.demo_noise > 0 and not cloth.demo_noise_holding  # the cloth tasks keep noise on every move
 
 
-def test_the_rope_cpu_budget_gives_dmfd_awacs_offline_phase_only():
+def test_the_rope_and_cloth_fold_cpu_budgets_give_dmfd_awacs_offline_phase_only():
     def oew(env="straighten_rope", algo="dmfd", budget="cpu", **kw):
         return resolve_config(TrainConfig(env=env, algo=algo, budget=budget, **kw)).offline_entropy_weight
 
@@ -50,6 +50,7 @@ def test_the_rope_cpu_budget_gives_dmfd_awacs_offline_phase_only():
     # the baselines keep their own offline loss; the cloth tasks and the paper's budget set nothing
     assert oew(algo="awac") is None and oew(algo="sac_lfd") is None
     assert oew(env="cloth_fold_diag") is None and oew(budget="paper") is None
+    assert oew(env="cloth_fold") == 0.0 and oew(env="cloth_fold", algo="awac") is None
     assert oew(offline_entropy_weight=0.1) == 0.1  # the user's value wins
 
 

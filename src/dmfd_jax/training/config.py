@@ -180,7 +180,12 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
 # episode. 128 of them: with the expert's still grasp (CLOTH_FOLD_PLAN.grasp_steps) the policies' grasps hit
 # and generalising over the starts became the limit (64 demos scored less, 20,000 offline updates less still:
 # experiments/results/learning_cpu_grasp_hold_cloth_fold.json).
-_CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, demo_batch=128)
+# Its offline phase is AWAC's (offline_entropy_weight 0), as the rope's: on the budget's seeds and on those of
+# --seed 1 that scored 0.574 and 0.490 against 0.522 and 0.331 with the entropy term; 512-wide networks or moved
+# copies of the demos on top of it moved the six seeds' mean by less than 0.02, batch 512, 20,000 updates and
+# 256 demos were no better on the budget's seeds (experiments/results/learning_cpu_cloth_fold_variants.json).
+_CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, demo_batch=128,
+                       offline_entropy_weight=0.0)
 # Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
 # the policy's approach generalises only from many demos; DART noise on the holding pickers alone shows the expert
 # pulling the rope back into shape after a perturbed move (noise on the approach makes the grasp miss). As on the
@@ -192,8 +197,8 @@ _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, dem
 # earlier install, learning_cpu_rope_5seeds.json), without it above AWAC over 3 and 5 seeds (learning_cpu.json
 # and the same file, constraints.txt's versions; the entropy term offline is unmeasured with them). That holds
 # for this budget's short online phase: after a longer one the policy of the entropy-free offline phase scored
-# lower (learning_cpu_rope_online.json, the earlier install). The cloth tasks keep the term (their DMfD rows meet
-# their targets with it; without it they are not measured).
+# lower (learning_cpu_rope_online.json, the earlier install). Cloth Fold drops it too (above); the diagonal
+# tasks keep the term (their DMfD rows meet their targets with it; without it they are not measured).
 CPU_BUDGET_PER_ENV = {"straighten_rope": dict(total_env_steps_state=100, chunk_env_steps=100, demo_episodes=768,
                                               demo_noise=0.2, demo_noise_holding=True, offline_updates=20_000,
                                               offline_entropy_weight=0.0, eval_every=0),
