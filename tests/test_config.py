@@ -47,7 +47,7 @@ def test_the_rope_and_cloth_fold_cpu_budgets_give_dmfd_awacs_offline_phase_only(
         return resolve_config(TrainConfig(env=env, algo=algo, budget=budget, **kw)).offline_entropy_weight
 
     assert oew() == 0.0
-    # the baselines keep their own offline loss; the cloth tasks and the paper's budget set nothing
+    # the baselines keep their own offline loss; the diagonal tasks and the paper's budget set nothing
     assert oew(algo="awac") is None and oew(algo="sac_lfd") is None
     assert oew(env="cloth_fold_diag") is None and oew(budget="paper") is None
     assert oew(env="cloth_fold") == 0.0 and oew(env="cloth_fold", algo="awac") is None

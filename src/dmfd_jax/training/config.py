@@ -180,10 +180,10 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
 # episode. 128 of them: with the expert's still grasp (CLOTH_FOLD_PLAN.grasp_steps) the policies' grasps hit
 # and generalising over the starts became the limit (64 demos scored less, 20,000 offline updates less still:
 # experiments/results/learning_cpu_grasp_hold_cloth_fold.json).
-# Its offline phase is AWAC's (offline_entropy_weight 0), as the rope's: on the budget's seeds and on those of
-# --seed 1 that scored 0.574 and 0.490 against 0.522 and 0.331 with the entropy term; 512-wide networks or moved
-# copies of the demos on top of it moved the six seeds' mean by less than 0.02, batch 512, 20,000 updates and
-# 256 demos were no better on the budget's seeds (experiments/results/learning_cpu_cloth_fold_variants.json).
+# Its offline phase is AWAC's (offline_entropy_weight 0), as the rope's: it scored more than with the entropy
+# term both on the budget's seeds and on the held-out ones of --seed 1, the one change of those tried that did
+# (wider networks, larger batches, more updates or demos, moved demo copies did not hold up on the held-out
+# seeds or were not better: experiments/results/learning_cpu_cloth_fold_variants.json).
 _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, demo_batch=128,
                        offline_entropy_weight=0.0)
 # Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
