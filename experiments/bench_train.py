@@ -63,6 +63,9 @@ class BenchArgs:
     """Folder of the JSON records."""
     tag: str = ""
     """Suffix of the output file name (default: the device)."""
+    profile: bool = False
+    """After the timed chunks, trace one more with jax.profiler and keep trace_summary.py's account of the
+    device's time in the record (its ``profile``): how much of the chunk the device was busy, and with what."""
     count_only: bool = False
     """Only count one update's operations and bytes (XLA's cost analysis on this backend), no timing, into
     update_count_<tag>.json. Run it on the CPU: a GPU compile hands the convolutions and matmuls to cuDNN and
@@ -98,6 +101,25 @@ def update_cost(cfg: TrainConfig, env, demos, repeats: int = 20) -> dict:
         dt = float(np.median(times))
         rec.update(update_s_median=dt, update_tflops_per_s=flops / dt / 1e12, update_gbytes_per_s=nbytes / dt / 1e9)
     return rec
+
+
+def profile_chunk(chunk_v, runner, params, trace_dir: str) -> dict:
+    """One more (warm) chunk under jax.profiler.trace, summarised per device by trace_summary.py; the trace
+    itself is deleted (it runs to tens of megabytes)."""
+    import shutil
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its sibling script, however this one was loaded
+    from trace_summary import load_events, summarize
+
+    t = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        runner, m = chunk_v(runner, params)
+        jax.block_until_ready(m)
+    wall = time.perf_counter() - t
+    summary = {"chunk_wall_s (traced)": wall, "devices": summarize(load_events(trace_dir))}
+    shutil.rmtree(trace_dir, ignore_errors=True)
+    return summary
 
 
 def count_key(args: dict) -> tuple:
@@ -161,6 +183,9 @@ def main(a: BenchArgs) -> dict:
            "args": dataclasses.asdict(a), "first_chunk_s (compile + run)": t_compile, "chunk_s_median": dt,
            "chunk_s_all": times, "critic_loss": float(np.mean(jax.device_get(m["critic_loss"]))),
            "jax": jax.__version__, "commit": provenance.commit(), "command": provenance.command()}
+    rec["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # the flags change what XLA compiles (command buffers...)
+    if a.profile:
+        rec["profile"] = profile_chunk(chunk_v, runner, params, os.path.join(a.out_dir, "trace"))
     if demos is not None:
         rec.update(update_cost(cfg, env, demos))
     print(json.dumps({k: v for k, v in rec.items() if k not in ("args", "chunk_s_all")}))

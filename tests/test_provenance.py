@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import subprocess
 import sys
@@ -278,3 +279,27 @@ def test_the_installed_numeric_packages_are_the_pinned_ones():
     installed, pinned = provenance.package_versions(), _constraints()
     differ = {k: (installed[k], v) for k, v in pinned.items() if installed[k] != v}
     assert not differ, f"installed != constraints.txt (run make setup): {differ}"
+
+
+def test_trace_summary_counts_overlaps_once_and_reads_only_device_processes(tmp_path):
+    ts = load_script("trace_summary")
+    assert ts.busy_time([(0, 10), (5, 15), (20, 30)]) == 25  # the overlap [5, 10) once, the gap [15, 20) not
+    assert ts.busy_time([(0, 10), (2, 3)]) == 10  # one event inside another
+    events = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+              {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}},
+              {"ph": "X", "pid": 1, "ts": 0.0, "dur": 4e5, "name": "fusion_1"},
+              {"ph": "X", "pid": 1, "ts": 6e5, "dur": 2e5, "name": "gemm"},
+              {"ph": "X", "pid": 1, "ts": 7e5, "dur": 3e5, "name": "fusion_1"},
+              {"ph": "X", "pid": 2, "ts": 0.0, "dur": 9e6, "name": "host work"}]
+    path = tmp_path / "plugins" / "profile" / "run"
+    path.mkdir(parents=True)
+    with gzip.open(path / "perfetto_trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    s = ts.summarize(ts.load_events(str(tmp_path)))
+    assert list(s) == ["/device:GPU:0"]  # the host's events are not the device's time
+    gpu = s["/device:GPU:0"]
+    assert gpu["events"] == 3 and gpu["span_s"] == pytest.approx(1.0) and gpu["busy_s"] == pytest.approx(0.8)
+    assert gpu["sum_s"] == pytest.approx(0.9) and gpu["busy_fraction"] == pytest.approx(0.8)
+    assert gpu["top"][0] == {"name": "fusion_1", "s": pytest.approx(0.7), "count": 2}
+    with pytest.raises(FileNotFoundError, match="create_perfetto_trace"):
+        ts.load_events(str(tmp_path / "plugins" / "missing"))
