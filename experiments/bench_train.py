@@ -51,6 +51,8 @@ class BenchArgs:
     """Image encoder: paper or code."""
     compute_dtype: str = "float32"
     """float32 or bfloat16."""
+    conv: str = "xla"
+    """How the image encoders convolve: xla or matmul (AgentConfig.conv)."""
     image_size: int = 32
     """Probe image size (image mode)."""
     buffer_capacity: int = 100_000
@@ -124,8 +126,10 @@ def profile_chunk(chunk_v, runner, params, trace_dir: str) -> dict:
 
 def count_key(args: dict) -> tuple:
     """What fixes an update's operation count (not the seeds or the loop): a count record matches a timed one by it."""
-    return tuple(args[k] for k in ("env", "obs_mode", "hidden_dim", "batch_size", "encoder", "compute_dtype",
-                                   "image_size", "algo"))
+    key = tuple(args[k] for k in ("env", "obs_mode", "hidden_dim", "batch_size", "encoder", "compute_dtype",
+                                  "image_size", "algo"))
+    # the conv only where it is not XLA's: the keys of the records from before the field stay as they were
+    return key if args.get("conv", "xla") == "xla" else key + (args["conv"],)
 
 
 def count_only(a: BenchArgs, cfg: TrainConfig, env, demos) -> dict:
@@ -144,7 +148,7 @@ def main(a: BenchArgs) -> dict:
         total_env_steps=a.chunk_env_steps * (a.chunks + 1), buffer_capacity=a.buffer_capacity,
         demo_episodes=a.demo_episodes, progress=False, tensorboard=False,
         agent=AgentConfig(hidden_dim=a.hidden_dim, batch_size=a.batch_size, encoder=a.encoder,
-                          compute_dtype=a.compute_dtype)))
+                          compute_dtype=a.compute_dtype, conv=a.conv)))
     if a.env == "probe":
         from dmfd_jax.tasks.probe import make_probe
 

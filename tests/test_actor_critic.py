@@ -74,3 +74,45 @@ def test_state_baselines_improve_on_probe(algo):
     *_, first, last, m = probe_train(algo, 1)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert last > first + 0.3, (first, last)
+
+
+@pytest.mark.parametrize("kernel,strides,padding", [((3, 3), (1, 1), "VALID"), ((3, 3), (2, 2), "VALID"),
+                                                    ((4, 4), (2, 2), ((1, 1), (1, 1)))])
+def test_matmul_conv_is_nn_conv_with_the_same_parameters(kernel, strides, padding):
+    # the matmul form is a drop-in for the encoders' nn.Conv: same parameter tree and initial values from the
+    # same key, and the same function of them (up to float32 rounding), also vmapped over parameter sets as the
+    # twin critics and the seeds are
+    from dmfd_jax.agents.networks import MatmulConv, conv_layer
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 13, 11, 3))  # [set, batch, H, W, C]
+    ref = conv_layer("xla", 7, kernel, strides, padding, jnp.float32, "Conv_0")
+    mm = conv_layer("matmul", 7, kernel, strides, padding, jnp.float32, "Conv_0")
+    assert isinstance(mm, MatmulConv)
+    p_ref = jax.vmap(lambda k: ref.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), 2))
+    p_mm = jax.vmap(lambda k: mm.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), 2))
+    assert jax.tree.structure(p_ref) == jax.tree.structure(p_mm)
+    for a, b in zip(jax.tree.leaves(p_ref), jax.tree.leaves(p_mm), strict=True):
+        np.testing.assert_array_equal(a, b)
+    p_mm = jax.tree.map(lambda v: v + 0.1, p_mm)  # a non-zero bias too
+    y_ref = jax.vmap(ref.apply)(p_mm, x)
+    y_mm = jax.vmap(mm.apply)(p_mm, x)
+    assert y_ref.shape == y_mm.shape
+    np.testing.assert_allclose(y_mm, y_ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("encoder", ["paper", "code", "bc"])
+def test_agents_with_either_conv_share_their_parameters_and_act_alike(encoder):
+    # a checkpoint of one conv choice loads into the other: AgentConfig.conv changes how, not what, is computed
+    batch = image_batch(b=4, size=32)
+    agents = [make_agent(resolve_agent_config(AgentConfig(encoder=encoder, conv=conv, hidden_dim=32,
+                                                          encoder_channels=4), "dmfd", "probe"), 2, True)
+              for conv in ("xla", "matmul")]
+    states = [a.init(jax.random.PRNGKey(3), batch.obs) for a in agents]
+    for a, b in zip(jax.tree.leaves(states[0].actor_params), jax.tree.leaves(states[1].actor_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    acts = [a.act(s.actor_params, batch.obs) for a, s in zip(agents, states, strict=True)]
+    np.testing.assert_allclose(acts[0], acts[1], rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(states[0].critic_params), jax.tree.leaves(states[1].critic_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="unknown conv 'fft'"):
+        make_agent(resolve_agent_config(AgentConfig(conv="fft"), "dmfd", "probe"), 2, True)

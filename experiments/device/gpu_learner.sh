@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Where a GPU learning run's time goes (issue 12's 5-minute goal), in one device command after
-# .devwarp/b/unpack.sh: the image trainer of the 60,000-step runs (code encoder, 3 seeds vmapped, 50 envs per
-# seed, probe env so the learner alone is timed) with its device time traced (bench_train.py --profile:
-# busy fraction and top kernels), beside one seed and beside XLA command buffers that also capture while
-# loops; then the cloth simulator at those runs' batch (50 envs per seed: 50 and 150).
-#   COMMIT=<sha> bash experiments/device/gpu_learner.sh
+# .devwarp/b/unpack.sh: the image trainer of the 60,000-step runs (code encoder, 50 envs per seed, probe env so
+# the learner alone is timed), its device time traced (bench_train.py --profile: busy fraction, top kernels).
+#   COMMIT=<sha> bash experiments/device/gpu_learner.sh xla      # XLA's conv: 3 seeds, 1 seed, and 3 seeds with XLA
+#                                                              # command buffers that capture while loops too;
+#                                                              # then the cloth simulator at the runs' batch (50, 150)
+#   COMMIT=<sha> bash experiments/device/gpu_learner.sh matmul   # AgentConfig.conv matmul (3 and 1 seeds) beside
+#                                                              # XLA's conv at 3 seeds, in the same command
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
 export DMFD_COMMIT=${COMMIT:-unknown}
@@ -12,10 +14,16 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:12}]" | cut -c1-200; }
 B=(python3 experiments/bench_train.py --out-dir "$OUT" --tag learner --obs-mode image --encoder code
-   --chunk-env-steps 500 --chunks 2 --profile)
-lim 110 "${B[@]}" --num-seeds 3 2>&1 | tail -n 2 | cut -c1-400
-lim 100 "${B[@]}" --num-seeds 1 2>&1 | tail -n 2 | cut -c1-400
-XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE \
-  lim 110 "${B[@]}" --num-seeds 3 --tag learner_cmdbuf 2>&1 | tail -n 2 | cut -c1-400
-lim 90 python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 50 150 --grid-blocks 256 \
-  --out "$OUT/bench_sim_b150.json" 2>&1 | tail -n 4
+   --chunk-env-steps 500 --chunks 2)
+if [[ ${1:-xla} == xla ]]; then
+  lim 280 "${B[@]}" --num-seeds 3 --profile 2>&1 | tail -n 2 | cut -c1-400
+  lim 100 "${B[@]}" --num-seeds 1 --profile 2>&1 | tail -n 2 | cut -c1-400
+  XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE \
+    lim 280 "${B[@]}" --num-seeds 3 --profile --tag learner_cmdbuf 2>&1 | tail -n 2 | cut -c1-400
+  lim 90 python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 50 150 --grid-blocks 256 \
+    --out "$OUT/bench_sim_b150.json" 2>&1 | tail -n 4
+else
+  lim 200 "${B[@]}" --num-seeds 3 --conv matmul --profile 2>&1 | tail -n 1 | cut -c1-600
+  lim 150 "${B[@]}" --num-seeds 3 2>&1 | tail -n 1 | cut -c1-600
+  lim 120 "${B[@]}" --num-seeds 1 --conv matmul 2>&1 | tail -n 1 | cut -c1-600
+fi

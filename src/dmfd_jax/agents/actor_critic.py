@@ -65,7 +65,7 @@ def make_actor_critic(config: AgentConfig, action_dim: int, use_image: bool) -> 
     dtype = compute_dtype(c)
     actor = make_actor(c, action_dim, use_image)
     critic = TwinCritic(use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim, dtype,
-                        inputs=c.critic_inputs, obs_norm=c.obs_norm, encoder_channels=c.encoder_channels)
+                        inputs=c.critic_inputs, obs_norm=c.obs_norm, encoder_channels=c.encoder_channels, conv=c.conv)
 
     # weight decay on the trained parameters only (not on the obs_norm constants)
     def decay_mask(p):
@@ -80,8 +80,8 @@ def make_actor_critic(config: AgentConfig, action_dim: int, use_image: bool) -> 
     actor_encoder = critic_encoder() if use_image and c.actor_encoder == "critic" else own_encoder()
     aux_loss = no_aux_loss()
     if c.curl_weight > 0:
-        aux_loss = curl(c.curl_weight, c.feature_dim, ImageEncoder(c.encoder, c.encoder_channels, c.feature_dim, dtype),
-                        c.actor_lr, c.encoder_tau, c.aug_pad)
+        key_encoder = ImageEncoder(c.encoder, c.encoder_channels, c.feature_dim, dtype, c.conv)
+        aux_loss = curl(c.curl_weight, c.feature_dim, key_encoder, c.actor_lr, c.encoder_tau, c.aug_pad)
 
     def init(key, obs: Observation, states: jnp.ndarray | None = None) -> AgentState:
         """``states`` [N, D]: what ``obs_norm`` standardises by (the demo rows; None: ``obs.state``)."""

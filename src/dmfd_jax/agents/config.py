@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from .networks import ACTIVATIONS, CRITIC_INPUTS, ENCODERS
+from .networks import ACTIVATIONS, CONVS, CRITIC_INPUTS, ENCODERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +29,11 @@ class AgentConfig:
     encoder_channels: int | None = None
     """Filters of each conv layer of the 'paper' and 'code' image encoders (paper: 32); the 'bc' CNN's three
     layers have 2x, 4x and 8x as many (the reference's 64, 128, 256 at 32)."""
+    conv: str | None = None
+    """How the image encoders convolve, the same parameters and function either way: 'xla' (XLA's
+    convolution; the default) or 'matmul' (the patches by slicing, then one matmul: vmapped over the twin
+    critics and the seeds a batched GEMM, where XLA's becomes a grouped convolution that cuDNN runs slowly on
+    a GPU). The two round differently, so a run is reproduced with the same choice."""
     critic_inputs: str | None = None
     """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
     'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""
@@ -109,6 +114,7 @@ AGENT_DEFAULTS: dict = dict(
     encoder="paper",
     feature_dim=50,
     encoder_channels=32,
+    conv="xla",
     critic_inputs="image+state",
     gamma=0.9,
     tau=0.005,
@@ -215,6 +221,8 @@ def check_agent_config(c: AgentConfig) -> None:
         raise ValueError(f"unknown activation {c.activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if c.encoder not in ENCODERS:
         raise ValueError(f"unknown encoder {c.encoder!r}; valid: {', '.join(ENCODERS)}")
+    if c.conv not in CONVS:
+        raise ValueError(f"unknown conv {c.conv!r}; valid: {', '.join(CONVS)}")
     if c.critic_inputs not in CRITIC_INPUTS:
         raise ValueError(f"unknown critic_inputs {c.critic_inputs!r}; valid: {', '.join(CRITIC_INPUTS)}")
     if c.compute_dtype not in ("float32", "bfloat16"):

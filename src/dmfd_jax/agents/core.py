@@ -47,7 +47,7 @@ def compute_dtype(c: AgentConfig):
 def make_actor(c: AgentConfig, action_dim: int, use_image: bool) -> Actor:
     return Actor(action_dim, use_image, c.hidden_dim, c.activation, c.encoder, c.feature_dim,
                  c.log_std_min, c.log_std_max, compute_dtype(c), obs_norm=c.obs_norm,
-                 encoder_channels=c.encoder_channels)
+                 encoder_channels=c.encoder_channels, conv=c.conv)
 
 
 def make_act(actor: Actor):

@@ -21,6 +21,12 @@ Actor head: mean = tanh(Dense(A)); state-independent log sigma = lo + (hi - lo) 
 (lo, hi) = (-6, 0), theta initialised 0 (sigma_0 = e^-3); a = mean + sigma eps, no tanh on the
 sample; the deterministic (evaluation) action is the mean.
 
+``conv`` picks how the encoders' convolutions are computed, the same parameters either way: ``"xla"``
+(``nn.Conv``, XLA's convolution) or ``"matmul"`` (:class:`MatmulConv`: the patches gathered by slicing,
+then one matmul). Vmapped over the twin critics and the seeds, XLA's convolution becomes a grouped
+convolution, which cuDNN runs with FFT and transposing kernels on a GPU; the matmul form stays one batched
+GEMM (experiments/results/bench_train_learner_*.json measure both).
+
 ``dtype`` is the matmul/conv compute dtype (``bfloat16`` for mixed precision on a GPU) of the encoders
 and the hidden layers; parameters and the output layers stay float32.
 """
@@ -38,6 +44,47 @@ from ..types import Observation
 
 ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "leaky_relu": nn.leaky_relu}
 ENCODERS = ("paper", "code", "bc")
+CONVS = ("xla", "matmul")
+
+
+class MatmulConv(nn.Module):
+    """``nn.Conv``'s VALID or explicitly padded convolution with the same parameters (``kernel`` [kh, kw, C,
+    F] and ``bias`` [F], same names, shapes and initialisers, so the two are interchangeable in one
+    checkpoint), computed as the kh x kw strided slices of the input stacked on the channel axis (the
+    patches, in the kernel's (kh, kw, C) order) times the kernel reshaped to [kh kw C, F]."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int] = (1, 1)
+    padding: Any = "VALID"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        kh, kw = self.kernel_size
+        sh, sw = self.strides
+        c = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, c, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        if self.padding != "VALID":
+            (pt, pb), (pl, pr) = self.padding
+            x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(pt, pb), (pl, pr), (0, 0)])
+        h, w = x.shape[-3], x.shape[-2]
+        oh, ow = (h - kh) // sh + 1, (w - kw) // sw + 1
+        patches = jnp.concatenate(
+            [x[..., i:i + sh * (oh - 1) + 1:sh, j:j + sw * (ow - 1) + 1:sw, :] for i in range(kh) for j in range(kw)],
+            axis=-1)
+        y = jnp.dot(patches.astype(self.dtype), kernel.reshape(kh * kw * c, self.features).astype(self.dtype))
+        return y + bias.astype(self.dtype)
+
+
+def conv_layer(conv: str, features: int, kernel_size, strides, padding, dtype, name: str) -> nn.Module:
+    """One encoder convolution, ``conv`` 'xla' (nn.Conv) or 'matmul' (MatmulConv), named as nn.Conv's
+    automatic names would be so both give the same parameter tree."""
+    if conv not in CONVS:
+        raise ValueError(f"unknown conv {conv!r}; valid: {', '.join(CONVS)}")
+    cls = nn.Conv if conv == "xla" else MatmulConv
+    return cls(features, kernel_size, strides=strides, padding=padding, dtype=dtype, name=name)
 
 
 class ImageEncoder(nn.Module):
@@ -45,17 +92,18 @@ class ImageEncoder(nn.Module):
     channels: int = 32           # filters of each conv ("paper", "code"); "bc" widens 2x, 4x, 8x of it
     feature_dim: int = 50
     dtype: Any = jnp.float32
+    conv: str = "xla"
 
     @nn.compact
     def __call__(self, image: jnp.ndarray) -> jnp.ndarray:
         x = image.astype(self.dtype) / 255.0
         if self.kind == "bc":
-            for ch in (2 * self.channels, 4 * self.channels, 8 * self.channels):
-                x = jnp.tanh(nn.Conv(ch, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), dtype=self.dtype)(x))
+            for i, ch in enumerate((2 * self.channels, 4 * self.channels, 8 * self.channels)):
+                x = jnp.tanh(conv_layer(self.conv, ch, (4, 4), (2, 2), ((1, 1), (1, 1)), self.dtype, f"Conv_{i}")(x))
             return x.reshape(x.shape[:-3] + (-1,))
         strides = (2, 1, 1, 1) if self.kind == "code" else (1, 1, 1, 1)
-        for s in strides:
-            x = nn.leaky_relu(nn.Conv(self.channels, (3, 3), strides=(s, s), padding="VALID", dtype=self.dtype)(x))
+        for i, s in enumerate(strides):
+            x = nn.leaky_relu(conv_layer(self.conv, self.channels, (3, 3), (s, s), "VALID", self.dtype, f"Conv_{i}")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         if self.kind == "code":
             x = nn.Dense(self.feature_dim, dtype=self.dtype)(x)
@@ -118,11 +166,12 @@ class Actor(nn.Module):
     dtype: Any = jnp.float32
     obs_norm: bool = False
     encoder_channels: int = 32
+    conv: str = "xla"
 
     @nn.compact
     def __call__(self, obs: Observation):
         if self.use_image:
-            x = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype)(obs.image)
+            x = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype, self.conv)(obs.image)
         else:
             x = (StateNorm()(obs.state) if self.obs_norm else obs.state).astype(self.dtype)
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(x)
@@ -148,6 +197,7 @@ class Critic(nn.Module):
     dtype: Any = jnp.float32
     inputs: str = "image+state"
     encoder_channels: int = 32
+    conv: str = "xla"
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
@@ -156,7 +206,7 @@ class Critic(nn.Module):
         if not (image and self.inputs == "image"):
             parts = [obs.state.astype(self.dtype)] + parts
         if image:
-            feat = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype)(obs.image)
+            feat = ImageEncoder(self.encoder, self.encoder_channels, self.feature_dim, self.dtype, self.conv)(obs.image)
             parts = [feat.astype(self.dtype)] + parts
         x = MLP(self.hidden_dim, 2, self.activation, self.dtype)(jnp.concatenate(parts, axis=-1))
         # float32 output layer: Q runs to thousands (x50 rewards) and bfloat16's 8-bit mantissa would round
@@ -178,6 +228,7 @@ class TwinCritic(nn.Module):
     inputs: str = "image+state"
     obs_norm: bool = False
     encoder_channels: int = 32
+    conv: str = "xla"
 
     @nn.compact
     def __call__(self, obs: Observation, action: jnp.ndarray):
@@ -186,4 +237,4 @@ class TwinCritic(nn.Module):
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
         return ensemble(self.use_image, self.hidden_dim, self.activation, self.encoder, self.feature_dim,
-                        self.dtype, self.inputs, self.encoder_channels)(obs, action)
+                        self.dtype, self.inputs, self.encoder_channels, self.conv)(obs, action)
