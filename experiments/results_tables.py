@@ -91,6 +91,8 @@ def bench_train() -> str:
             count, rate = ("—", "—") if flops is None else (f"{flops / 1e9:,.1f}",
                                                             f"{flops / r['update_s_median'] / 1e12:.1f}")
             enc = f", {r['args']['encoder']} encoder" if r["obs"] == "image" else ""
+            enc += ", matmul conv" if r["args"].get("conv", "xla") == "matmul" else ""
+            enc += ", XLA command buffers with while loops" if "WHILE" in r.get("xla_flags", "") else ""
             rows.append(f"| {r['device']} | {r['env']} {r['obs']}{enc} | {r['seeds']} | {r['args']['compute_dtype']} "
                         f"| {r['update_s_median'] * 1e3:.2f} | {count} | {rate} | {r['update_flops'] / 1e9:,.1f} "
                         f"| {r['env_steps_per_s'] / r['seeds']:,.0f} | {r.get('commit', '—')} |")
@@ -122,9 +124,8 @@ def bench_sim() -> str:
         keys = sorted({(r["task"], r["resolution"], r["batch"]) for r in recs})
         for task, res, b in keys:
             cell = {}
-            for r in recs:
-                if (r["task"], r["resolution"], r["batch"]) != (task, res, b):
-                    continue
+            mine = [r for r in recs if (r["task"], r["resolution"], r["batch"]) == (task, res, b)]
+            for r in mine:
                 if r["backend"] == "jax":
                     cell["jax"] = f"{r['env_steps_per_s']:,.0f}"
                     continue
@@ -132,7 +133,7 @@ def bench_sim() -> str:
                 threads = ", ".join(f"{n} {v}" for n, v in (("grid", g), ("substeps", f)) if v)
                 cell[variants[g > 0, f > 0]] = f"{r['env_steps_per_s']:,.0f}" + (f" ({threads})" if threads else "")
             cols = " | ".join(cell.get(k, "—") for k in ("warp", "grid", "fused", "both", "jax"))
-            commit = recs[0].get("commit", "—")
+            commit = ", ".join(dict.fromkeys(r.get("commit", "—") for r in mine))  # the row's own records'
             rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {cols} | {commit} |")
     return "\n".join(rows)
 
