@@ -5,7 +5,7 @@
 #   COMMIT=<sha> bash experiments/device/gpu_learner.sh xla      # XLA's conv: 3 seeds, 1 seed, and 3 seeds with XLA
 #                                                              # command buffers that capture while loops too;
 #                                                              # then the cloth simulator at the runs' batch (50, 150)
-#   COMMIT=<sha> bash experiments/device/gpu_learner.sh matmul   # AgentConfig.conv matmul (3 and 1 seeds) beside
+#   COMMIT=<sha> bash experiments/device/gpu_learner.sh matmul   # AgentConfig.conv matmul (3 seeds, traced) beside
 #                                                              # XLA's conv at 3 seeds, in the same command
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
@@ -25,5 +25,4 @@ if [[ ${1:-xla} == xla ]]; then
 else
   lim 200 "${B[@]}" --num-seeds 3 --conv matmul --profile 2>&1 | tail -n 1 | cut -c1-600
   lim 150 "${B[@]}" --num-seeds 3 2>&1 | tail -n 1 | cut -c1-600
-  lim 120 "${B[@]}" --num-seeds 1 --conv matmul 2>&1 | tail -n 1 | cut -c1-600
 fi
