@@ -57,7 +57,8 @@ def learning_gpu() -> str:
         env = r["env"] + (f" ({', '.join(r['env_overrides'])})" if r.get("env_overrides") else "")
         obs = r["obs_mode"] + (f", {r['encoder']} encoder" if r["obs_mode"] == "image" else "") \
             + (f", {r['compute_dtype']}" if r.get("compute_dtype", "float32") != "float32" else "") \
-            + (f", {r['activation']} heads" if r.get("activation", "tanh") != "tanh" else "")
+            + (f", {r['activation']} heads" if r.get("activation", "tanh") != "tanh" else "") \
+            + (", matmul conv" if r.get("conv", "xla") == "matmul" else "")
         algo = r["algo"] + (", reward norm" if r.get("reward_norm") and r["budget"] == "paper" else "")
         demos = f"noise {r['demo_noise']}" + (", holding only" if r.get("demo_noise_holding") else "") \
             + (f", expert flag zone {100 * r['demo_expert_zone']:g} cm" if r.get("demo_expert_zone") else "")

@@ -138,6 +138,8 @@ def collect(files_at: Path, name: str, note: str = "", lost_run: str | None = No
            "encoder": agent.get("encoder"), "compute_dtype": agent.get("compute_dtype"),
            # --agent.activation leaky_relu: the public code's dense heads (the paper budget's are tanh)
            "activation": agent.get("activation"),
+           # --agent.conv matmul: the encoders' convolutions as one batched matmul (a run from before the field: XLA's)
+           "conv": agent.get("conv", "xla"),
            # --reward-norm True (the CPU budget's knob on the paper's budget): another setting, another row
            "reward_norm": bool(cfg.get("reward_norm", False)),
            "curve": [_point(c) for c in curve]}
@@ -171,7 +173,7 @@ def collect(files_at: Path, name: str, note: str = "", lost_run: str | None = No
 
 # a run on an overridden task (another grid) or with another encoder / dtype / reward scale / demo noise is its own
 # record, not a replacement of the default one's
-KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "activation", "reward_norm",
+KEY = ("env", "env_overrides", "obs_mode", "algo", "encoder", "compute_dtype", "activation", "conv", "reward_norm",
        "demo_noise_holding", "demo_expert_zone", "env_steps", "device")
 
 
