@@ -103,6 +103,8 @@ def test_matmul_conv_is_nn_conv_with_the_same_parameters(kernel, strides, paddin
 @pytest.mark.parametrize("encoder", ["paper", "code", "bc"])
 def test_agents_with_either_conv_share_their_parameters_and_act_alike(encoder):
     # a checkpoint of one conv choice loads into the other: AgentConfig.conv changes how, not what, is computed
+    from dmfd_jax.agents.networks import MatmulConv
+
     batch = image_batch(b=4, size=32)
     agents = [make_agent(resolve_agent_config(AgentConfig(encoder=encoder, conv=conv, hidden_dim=32,
                                                           encoder_channels=4), "dmfd", "probe"), 2, True)
@@ -114,5 +116,7 @@ def test_agents_with_either_conv_share_their_parameters_and_act_alike(encoder):
     np.testing.assert_allclose(acts[0], acts[1], rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(states[0].critic_params), jax.tree.leaves(states[1].critic_params), strict=True):
         np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="padding 'VALID' or"):
+        MatmulConv(4, (3, 3), padding="SAME").init(jax.random.PRNGKey(0), batch.obs.image[..., :1].astype(jnp.float32))
     with pytest.raises(ValueError, match="unknown conv 'fft'"):
         make_agent(resolve_agent_config(AgentConfig(conv="fft"), "dmfd", "probe"), 2, True)

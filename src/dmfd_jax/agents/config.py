@@ -32,8 +32,9 @@ class AgentConfig:
     conv: str | None = None
     """How the image encoders convolve, the same parameters and function either way: 'xla' (XLA's
     convolution; the default) or 'matmul' (the patches by slicing, then one matmul: vmapped over the twin
-    critics and the seeds a batched GEMM, where XLA's becomes a grouped convolution that cuDNN runs slowly on
-    a GPU). The two round differently, so a run is reproduced with the same choice."""
+    critics and the seeds a batched GEMM, where XLA's becomes a grouped convolution that cuDNN runs with FFT
+    kernels on a GPU; the README's trainer benchmark times both, a small difference). The two round
+    differently, so a run is reproduced with the same choice."""
     critic_inputs: str | None = None
     """Image mode: what the critics see besides the action: 'image+state' (the paper's asymmetric critic),
     'image' or 'state' (the critic-input ablation of the paper's Fig. 4). State mode: always the state."""

@@ -25,7 +25,8 @@ sample; the deterministic (evaluation) action is the mean.
 (``nn.Conv``, XLA's convolution) or ``"matmul"`` (:class:`MatmulConv`: the patches gathered by slicing,
 then one matmul). Vmapped over the twin critics and the seeds, XLA's convolution becomes a grouped
 convolution, which cuDNN runs with FFT and transposing kernels on a GPU; the matmul form stays one batched
-GEMM (experiments/results/bench_train_learner_*.json measure both).
+GEMM but writes out its patches. experiments/results/bench_train_learner_*.json time both: the difference is
+small, both updates being bound by the memory traffic of the encoders.
 
 ``dtype`` is the matmul/conv compute dtype (``bfloat16`` for mixed precision on a GPU) of the encoders
 and the hidden layers; parameters and the output layers stay float32.
@@ -66,6 +67,9 @@ class MatmulConv(nn.Module):
         c = x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, c, self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        if isinstance(self.padding, str) and self.padding != "VALID":
+            raise ValueError(f"MatmulConv takes padding 'VALID' or ((top, bottom), (left, right)), "
+                             f"got {self.padding!r}")
         if self.padding != "VALID":
             (pt, pb), (pl, pr) = self.padding
             x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(pt, pb), (pl, pr), (0, 0)])
