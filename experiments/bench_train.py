@@ -126,10 +126,10 @@ def profile_chunk(chunk_v, runner, params, trace_dir: str) -> dict:
 
 def count_key(args: dict) -> tuple:
     """What fixes an update's operation count (not the seeds or the loop): a count record matches a timed one by it."""
-    key = tuple(args[k] for k in ("env", "obs_mode", "hidden_dim", "batch_size", "encoder", "compute_dtype",
-                                  "image_size", "algo"))
-    # the conv only where it is not XLA's: the keys of the records from before the field stay as they were
-    return key if args.get("conv", "xla") == "xla" else key + (args["conv"],)
+    # a record from before BenchArgs.conv ran XLA's convolution
+    return tuple(args.get(k, "xla") if k == "conv" else args[k]
+                 for k in ("env", "obs_mode", "hidden_dim", "batch_size", "encoder", "compute_dtype", "image_size",
+                           "algo", "conv"))
 
 
 def count_only(a: BenchArgs, cfg: TrainConfig, env, demos) -> dict:
