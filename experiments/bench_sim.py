@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmfd_jax import sim
+from dmfd_jax import sim, warp_bridge
 from dmfd_jax.provenance import command, commit, device_name
 from dmfd_jax.sim.defaults import DEFAULT_CLOTH_RESOLUTION, cloth_config
 
@@ -89,6 +89,32 @@ def time_steps(model, state, action, cfg, backend, min_time: float, repeats: int
     return statistics.median(rates)
 
 
+def profile_steps(model, state, action, cfg, backend, steps: int, trace_dir: str) -> dict:
+    """``steps`` more (warm) steps under jax.profiler.trace, summarised by trace_summary.py: the device's busy
+    fraction and the kernels that took its time, per env step (the trace itself is deleted)."""
+    import shutil
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from trace_summary import load_events, summarize
+
+    st = sim.step_jit(model, state, action, cfg, backend)
+    jax.block_until_ready(st)
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(steps):
+            st = sim.step_jit(model, st, action, cfg, backend)
+        jax.block_until_ready(st)
+    devices = summarize(load_events(trace_dir), top=24)
+    shutil.rmtree(trace_dir, ignore_errors=True)
+    for d in devices.values():  # per env step of the whole batch: what one call of the step costs
+        d["busy_ms_per_step"] = 1e3 * d["busy_s"] / steps
+        d["events_per_step"] = d["events"] / steps
+        for t in d["top"]:
+            t["us_per_step"] = 1e6 * t["s"] / steps
+            t["per_step"] = t["count"] / steps
+    return {"steps": steps, "devices": devices}
+
+
 def block_variants(backend: str, task: str, values: list[int] | None) -> list:
     """The block sizes to time for this backend and task ([None]: the config's own)."""
     return values if backend == "warp" and task != "rope" and values else [None]
@@ -122,6 +148,9 @@ def main(argv=None) -> int:
     ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=str, default=None)
+    ap.add_argument("--profile", type=int, default=0, metavar="STEPS",
+                    help="after timing each row, trace STEPS more steps with jax.profiler and keep the device's "
+                         "busy time and top kernels per step in the record (its 'profile')")
     args = ap.parse_args(argv)
 
     dev = device_name()
@@ -156,7 +185,11 @@ def main(argv=None) -> int:
                        "self_collision": cfg.self_collision, "grid_block": cfg.grid_block,
                        "substep_block": cfg.substep_block, "substep_shared": cfg.substep_shared,
                        "graph_mode": os.environ.get("DMFD_WARP_GRAPH_MODE", "default"),
+                       "fast_math": warp_bridge.fast_math(),
                        "jax": jax.__version__, "commit": commit(), "command": command(argv)}
+                if args.profile > 0:
+                    rec["profile"] = profile_steps(model, state, action, cfg, backend, args.profile,
+                                                   str(out.parent / f"trace_{os.getpid()}"))
                 records.append(rec)
                 sub = None if substep_block is None else f"{substep_block[0]}{'s' if substep_block[1] else ''}"
                 label = "/".join([backend] + [str(v) for v in (grid_block, sub) if v is not None])

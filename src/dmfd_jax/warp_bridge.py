@@ -26,6 +26,22 @@ import warp as wp
 if os.environ.get("DMFD_WARP_VERBOSE", "0") != "1":
     wp.config.log_level = wp.LOG_WARNING
 
+def kernel_module_options() -> dict:
+    """Options of the project's Warp kernel modules. Nothing differentiates through them (JAX never asks
+    Warp for gradients), so no adjoints, which are most of a module's first-load compile time
+    (experiments/bench_compile.py). ``DMFD_WARP_FAST_MATH=1`` compiles them with CUDA's fast math
+    (approximate division, square root and reciprocal: different rounding, so the Warp kernels then match
+    their pure-JAX twins only to a tolerance); the simulator benchmark records which was used."""
+    return {"enable_backward": False, "fast_math": fast_math()}
+
+
+def fast_math() -> bool:
+    env = os.environ.get("DMFD_WARP_FAST_MATH", "0")
+    if env not in ("0", "1"):
+        raise ValueError(f"DMFD_WARP_FAST_MATH={env!r}; expected 0 or 1")
+    return env == "1"
+
+
 GRAPH_MODES = {
     "none": wp.JaxCallableGraphMode.NONE,
     "jax": wp.JaxCallableGraphMode.JAX,

@@ -16,10 +16,10 @@ from typing import Any
 
 import warp as wp
 
-# Nothing differentiates through these kernels (JAX never asks Warp for gradients), so Warp is told not
-# to generate their adjoints, which are most of a module's first-load compile time for the CPU and the
-# GPU alike (experiments/bench_compile.py).
-wp.set_module_options({"enable_backward": False})
+from ..warp_bridge import kernel_module_options
+
+# no adjoints (nothing differentiates through these kernels); fast math only when asked for
+wp.set_module_options(kernel_module_options())
 
 EPS = wp.constant(1e-9)
 CONTACT_TOL = wp.constant(1e-4)
