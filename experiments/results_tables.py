@@ -11,6 +11,7 @@ README cannot drift from its file.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import re
 import sys
@@ -118,7 +119,7 @@ def bench_sim() -> str:
             "| Warp, both | JAX twin env-steps/s | commit |",
             "|---|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_sim_*.json")):
-        if path.name.startswith("bench_sim_graph_modes"):
+        if path.name.startswith(("bench_sim_graph_modes", "bench_sim_profile")):
             continue
         recs = json.loads(path.read_text())
         recs = [r for r in recs if r.get("graph_mode", "default") == "default"]
@@ -136,6 +137,27 @@ def bench_sim() -> str:
             cols = " | ".join(cell.get(k, "—") for k in ("warp", "grid", "fused", "both", "jax"))
             commit = ", ".join(dict.fromkeys(r.get("commit", "—") for r in mine))  # the row's own records'
             rows.append(f"| {recs[0]['device']} | {task} | {res} | {b} | {cols} | {commit} |")
+    return "\n".join(rows)
+
+
+def sim_profile() -> str:
+    """bench_sim_profile_*.json (bench_sim.py --profile, gpu_profile.sh): where a cloth env step's device time
+    goes, per kernel family (the name before Warp's module hash), with IEEE and with fast math."""
+    rows = ["| device | B | math | env-steps/s | device busy per env step | kernels and copies per env step "
+            "| solve passes | self-collision list | the rest | commit |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_sim_profile_*.json")):
+        for r in json.loads(path.read_text()):
+            for d in r["profile"]["devices"].values():
+                fam = collections.Counter()
+                for t in d["top"]:
+                    fam[t["name"].split("_cuda_kernel")[0].rsplit("_", 1)[0]] += t["us_per_step"]
+                total = 1e3 * d["busy_ms_per_step"]
+                solve, grid = fam.pop("solve_kernel", 0.0), fam.pop("grid_candidates_kernel", 0.0)
+                rest = total - solve - grid
+                rows.append(f"| {r['device']} | {r['batch']} | {'fast' if r.get('fast_math') else 'IEEE'} "
+                            f"| {r['env_steps_per_s']:,.0f} | {d['busy_ms_per_step']:.2f} ms "
+                            f"| {d['events_per_step']:.0f} | {solve / 1e3:.2f} ms ({solve / total:.0%}) "
+                            f"| {grid / 1e3:.2f} ms ({grid / total:.0%}) | {rest / 1e3:.2f} ms | {r['commit']} |")
     return "\n".join(rows)
 
 
@@ -202,7 +224,7 @@ def bench_gym() -> str:
 
 
 TABLES = {"learning": learning, "learning_gpu": learning_gpu, "bench_train": bench_train, "experts": experts,
-          "bench_sim": bench_sim, "sim_kernels": sim_kernels, "graph_modes": graph_modes,
+          "bench_sim": bench_sim, "sim_profile": sim_profile, "sim_kernels": sim_kernels, "graph_modes": graph_modes,
           "bench_render": bench_render, "bench_gym": bench_gym}
 MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 

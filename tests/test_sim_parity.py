@@ -274,4 +274,54 @@ def test_kernel_modules_compile_without_adjoints():
 
     for module in (kernels, render_kernels):
         assert wp.get_module(module.__name__).options["enable_backward"] is False, module.__name__
-    assert kernels.substeps_shared_kernel(16, 32).options["enable_backward"] is False  # its own "unique" module
+    assert kernels.substeps_shared_kernel(16, 32).module.options["enable_backward"] is False  # its own "unique" module
+
+
+def test_fast_math_setting_is_checked_and_reaches_every_kernel_module(monkeypatch):
+    import warp as wp
+
+    from dmfd_jax import warp_bridge
+    from dmfd_jax.sim import kernels
+
+    monkeypatch.setenv("DMFD_WARP_FAST_MATH", "yes")
+    with pytest.raises(ValueError, match="DMFD_WARP_FAST_MATH"):
+        warp_bridge.kernel_module_options()
+    monkeypatch.setenv("DMFD_WARP_FAST_MATH", "1")
+    assert warp_bridge.kernel_module_options() == {"enable_backward": False, "fast_math": True}
+    # a kernel built after the setting (sizes no other test asks for: the builder is cached)
+    assert kernels.substeps_shared_kernel(24, 48).module.options["fast_math"] is True
+    monkeypatch.delenv("DMFD_WARP_FAST_MATH")
+    assert wp.get_module(kernels.__name__).options["fast_math"] is False  # this process imported them without it
+
+
+FAST_MATH_CHILD = """
+import dataclasses, sys
+import jax.numpy as jnp, numpy as np, warp as wp
+sys.path.insert(0, "tests")
+import scenes
+from dmfd_jax import sim
+from dmfd_jax.sim import kernels
+assert wp.get_module(kernels.__name__).options["fast_math"] is True
+cfg = dataclasses.replace(scenes.TEST_CLOTH, steps_per_action=5)
+model, state = scenes.folded_cloth(num_envs=2)
+acts = jnp.asarray(scenes.actions(5, 2, 1, (0.2, 0.5, 0.1, 1.0)))
+_, tw = sim.rollout(model, state, acts, cfg, "warp")
+_, tj = sim.rollout(model, state, acts, cfg, "jax")
+print(float(np.max(np.abs(np.asarray(tw) - np.asarray(tj)))))
+"""
+
+
+def test_fast_math_kernels_stay_near_the_twin():
+    # fast math (approximate division and square root) changes the rounding, not the physics: the
+    # trajectory stays within 10x the IEEE parity tolerance of the twin (its own process: the module's
+    # options are fixed when it is first imported)
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DMFD_WARP_FAST_MATH": "1"}
+    out = subprocess.run([sys.executable, "-c", FAST_MATH_CHILD], env=env, capture_output=True, text=True,
+                         timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    err = float(out.stdout.strip().splitlines()[-1])
+    assert err <= 10 * TOL, f"fast-math Warp vs JAX max |dx| = {err:.3g} m"
