@@ -296,30 +296,33 @@ def test_fast_math_setting_is_checked_and_reaches_every_kernel_module(monkeypatc
 
 FAST_MATH_CHILD = """
 import dataclasses, sys
-import jax.numpy as jnp, numpy as np, warp as wp
+import jax, jax.numpy as jnp, numpy as np, warp as wp
 sys.path.insert(0, "tests")
 import scenes
 from dmfd_jax import sim
 from dmfd_jax.sim import kernels
 assert wp.get_module(kernels.__name__).options["fast_math"] is True
+gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
 cfg = dataclasses.replace(scenes.TEST_CLOTH, steps_per_action=5)
-model, state = scenes.folded_cloth(num_envs=2)
-acts = jnp.asarray(scenes.actions(5, 2, 1, (0.2, 0.5, 0.1, 1.0)))
+model, state = scenes.folded_cloth(num_envs=4)
+acts = jnp.asarray(scenes.actions(5, 4, 1, (0.2, 0.5, 0.1, 1.0)))
+model, state, acts = jax.device_put((model, state, acts), gpu)
 _, tw = sim.rollout(model, state, acts, cfg, "warp")
 _, tj = sim.rollout(model, state, acts, cfg, "jax")
-print(float(np.max(np.abs(np.asarray(tw) - np.asarray(tj)))))
+print(float(jnp.max(jnp.abs(tw - tj))))
 """
 
 
-def test_fast_math_kernels_stay_near_the_twin():
-    # fast math (approximate division and square root) changes the rounding, not the physics: the
-    # trajectory stays within 10x the IEEE parity tolerance of the twin (its own process: the module's
-    # options are fixed when it is first imported)
+@pytest.mark.gpu
+def test_fast_math_kernels_stay_near_the_twin_on_gpu():
+    # CUDA fast math (approximate division and square root) changes the rounding, not the physics: the
+    # trajectory stays within 10x the IEEE parity tolerance of the twin. Its own process: a module's options
+    # are fixed when it is first imported. GPU only: Warp's CPU build takes no fast-math flag.
     import os
     import subprocess
     import sys
 
-    env = {**os.environ, "DMFD_WARP_FAST_MATH": "1"}
+    env = {**os.environ, "DMFD_WARP_FAST_MATH": "1", "JAX_PLATFORMS": "cuda,cpu"}
     out = subprocess.run([sys.executable, "-c", FAST_MATH_CHILD], env=env, capture_output=True, text=True,
                          timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert out.returncode == 0, out.stderr[-2000:]

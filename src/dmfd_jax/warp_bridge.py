@@ -26,12 +26,14 @@ import warp as wp
 if os.environ.get("DMFD_WARP_VERBOSE", "0") != "1":
     wp.config.log_level = wp.LOG_WARNING
 
+
 def kernel_module_options() -> dict:
     """Options of the project's Warp kernel modules. Nothing differentiates through them (JAX never asks
     Warp for gradients), so no adjoints, which are most of a module's first-load compile time
     (experiments/bench_compile.py). ``DMFD_WARP_FAST_MATH=1`` compiles them with CUDA's fast math
-    (approximate division, square root and reciprocal: different rounding, so the Warp kernels then match
-    their pure-JAX twins only to a tolerance); the simulator benchmark records which was used."""
+    on a GPU (approximate division, square root and reciprocal: different rounding, so the Warp kernels then
+    match their pure-JAX twins only to a tolerance; Warp's CPU build has no such flag and ignores it); the
+    simulator benchmark records which was used."""
     return {"enable_backward": False, "fast_math": fast_math()}
 
 
