@@ -5,6 +5,7 @@
 # 1. the cloth simulator (Warp, per-pass kernels, block grid) at B = 1 and 1,024, each row followed by a traced
 #    block of steps (bench_sim.py --profile: busy time and top kernels per env step), with Warp's default IEEE
 #    math and then with DMFD_WARP_FAST_MATH=1, side by side on the same machine;
+#    (first, the GPU-marked test of fast math against the twin: how far its trajectories drift);
 # 2. the image learner of the 60,000-step runs (code encoder, 3 seeds, 50 envs per seed, probe env) in float32
 #    and in bfloat16 (AgentConfig.compute_dtype), XLA's conv and the matmul conv.
 set -uo pipefail
@@ -13,6 +14,8 @@ export DMFD_COMMIT=${COMMIT:-unknown}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:12}]" | cut -c1-200; }
+JAX_PLATFORMS=cuda,cpu lim 240 python3 -m pytest -q -o addopts= -p no:cacheprovider -m gpu tests/test_sim_parity.py \
+  -k fast_math 2>&1 | tail -n 3
 for fm in 0 1; do
   DMFD_WARP_FAST_MATH=$fm lim 150 python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
     --grid-blocks 256 --profile 10 --out "$OUT/bench_sim_profile_fm$fm.json" 2>&1 | tail -n 3
