@@ -62,21 +62,20 @@ def test_image_baseline_update(algo):
         make_agent(c, 2, False)
 
 
-# DrQ's case fails with constraints.txt's versions: in 2 chunks it ends where it began (its probe p_hat dips, then
-# recovers over 3-4 chunks, at two seeds tried short of the +0.3 this test asks). Kept, not loosened, as the known
-# gap it is: the DrQ baseline's probe learning is unshown with the pinned install.
-_DRQ_PINNED = pytest.mark.xfail(reason="DrQ does not learn the probe in 2 chunks with the pinned versions",
-                                strict=False)
+# DrQ's probe p_hat dips in its first chunk, then recovers: with constraints.txt's versions it ends its 2nd chunk
+# about where it began and passes the +0.3 only in its 5th, so it gets 5 chunks at the same threshold (the
+# expected failure it was at 2 chunks could not fail, so it showed nothing either way)
+_PROBE_CHUNKS = {"sac_drq": 5, "sac_curl": 2}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", [pytest.param("sac_drq", marks=_DRQ_PINNED), "sac_curl"])
+@pytest.mark.parametrize("algo", ["sac_drq", "sac_curl"])
 def test_image_baselines_learn_probe(algo):
-    """Pixels only for the actor (16 px probe images, in-update random shifts): 2,000 env steps, with
+    """Pixels only for the actor (16 px probe images, in-update random shifts): 2,000 env steps (DrQ 5,000), with
     gamma 0.9 for the 10-step probe (the presets' 0.99 is for 75-step tasks; with it sac_curl was seen
     at -0.23 -> -0.05 after 2 chunks, sac_drq at -0.34 -> 0.47)."""
-    *_, first, last, m = probe_train(algo, 2, "image", after=dict(gamma=0.9), hidden_dim=64, batch_size=32,
-                                      encoder_channels=16)
+    *_, first, last, m = probe_train(algo, _PROBE_CHUNKS[algo], "image", after=dict(gamma=0.9), hidden_dim=64,
+                                      batch_size=32, encoder_channels=16)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert last > first + 0.3, (first, last)
 
