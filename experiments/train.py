@@ -16,7 +16,7 @@ import json
 import os
 import sys
 
-from dmfd_jax.agents.dmfd import make_agent
+from dmfd_jax.agents.dmfd import make_agent, policy_params
 from dmfd_jax.training.config import TrainConfig, config_to_dict, resolve_config
 from dmfd_jax.training.inputs import get_demos, make_env
 
@@ -68,7 +68,7 @@ def main(config: TrainConfig) -> dict:
         from dmfd_jax.rollout import write_seed_gifs
 
         agent = make_agent(config.agent, env.action_dim, config.obs_mode == "image")
-        write_seed_gifs(eval_env, params, agent.act, result.runner.agent.actor_params, config.run_dir)
+        write_seed_gifs(eval_env, params, agent.act, policy_params(result.runner.agent), config.run_dir)
     final = result.history[-1] if result.history else {}
     summary = {"env": config.env, "algo": config.algo, "obs_mode": config.obs_mode,
                "env_steps": result.chunks_done * config.chunk_env_steps, "num_seeds": config.num_seeds,

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import image_batch, probe_train
+from helpers import image_batch, probe_setup, probe_train
 
 from dmfd_jax.agents import AgentConfig, make_agent, resolve_agent_config
 from dmfd_jax.tasks.probe import make_probe
@@ -120,3 +120,59 @@ def test_agents_with_either_conv_share_their_parameters_and_act_alike(encoder):
         MatmulConv(4, (3, 3), padding="SAME").init(jax.random.PRNGKey(0), batch.obs.image[..., :1].astype(jnp.float32))
     with pytest.raises(ValueError, match="unknown conv 'fft'"):
         make_agent(resolve_agent_config(AgentConfig(conv="fft"), "dmfd", "probe"), 2, True)
+
+
+def _leaves_equal(a, b, rtol=0.0, atol=0.0):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("algo", ["dmfd", "bc"])
+def test_averaged_actor_is_the_polyak_average_the_policy_uses(algo):
+    """actor_ema: avg' = ema * actor' + (1 - ema) * avg after every update, from avg = actor at init; what
+    evaluations and saved policies read (policy_params). Off (0, the paper's) there is no average at all, so the
+    state keeps the leaves, and the checkpoints the layout, they had without the field."""
+    from dmfd_jax.agents.dmfd import policy_params
+
+    b = image_batch()
+    batch = b.replace(obs=b.obs.replace(image=None), next_obs=b.next_obs.replace(image=None))
+    base = resolve_agent_config(AgentConfig(hidden_dim=16, batch_size=8), algo)
+    assert base.actor_ema == 0.0
+    off = make_agent(base, 2, False)
+    s_off = off.init(jax.random.PRNGKey(0), batch.obs)
+    assert s_off.averaged_actor is None and policy_params(s_off) is s_off.actor_params
+    agent = make_agent(dataclasses.replace(base, actor_ema=0.25), 2, False)
+    s0 = agent.init(jax.random.PRNGKey(0), batch.obs)
+    assert len(jax.tree.leaves(s0)) == len(jax.tree.leaves(s_off)) + len(jax.tree.leaves(s0.actor_params))
+    _leaves_equal(s0.averaged_actor, s0.actor_params)
+    s1, _ = jax.jit(agent.update)(s0, batch, jax.random.PRNGKey(1))
+    s2, _ = jax.jit(agent.update)(s1, batch, jax.random.PRNGKey(2))
+    want = jax.tree.map(lambda a0, a1, a2: 0.25 * a2 + 0.75 * (0.25 * a1 + 0.75 * a0),
+                        s0.actor_params, s1.actor_params, s2.actor_params)
+    _leaves_equal(s2.averaged_actor, want, rtol=1e-5, atol=1e-7)
+    assert policy_params(s2) is s2.averaged_actor
+    assert not all(np.allclose(np.asarray(x), np.asarray(y))
+                   for x, y in zip(jax.tree.leaves(s2.averaged_actor), jax.tree.leaves(s2.actor_params), strict=True))
+    # the trained actor itself is the one without the average
+    s_off2, _ = jax.jit(off.update)(jax.jit(off.update)(s_off, batch, jax.random.PRNGKey(1))[0], batch,
+                                    jax.random.PRNGKey(2))
+    _leaves_equal(s_off2.actor_params, s2.actor_params)
+    with pytest.raises(ValueError, match="actor_ema"):
+        make_agent(dataclasses.replace(base, actor_ema=-0.1), 2, False)
+
+
+def test_evaluation_reads_the_averaged_actor():
+    """The trainer's evaluation acts with policy_params: an average set apart from the actor changes it."""
+    c = resolve_config(TrainConfig(env="probe", algo="dmfd", num_envs=4, total_env_steps=8, chunk_env_steps=8,
+                                   demo_episodes=4, buffer_capacity=64, eval_every=0, eval_episodes=4,
+                                   progress=False, tensorboard=False,
+                                   agent=AgentConfig(hidden_dim=16, batch_size=8, actor_ema=0.5)))
+    env, params, demos = probe_setup(c)
+    fns = make_train(c, env, params, demos)
+    runner = jax.jit(fns.init)(jax.random.PRNGKey(0), params, demos)
+    key = jax.random.PRNGKey(3)
+    same = jax.jit(fns.evaluate)(runner, key, params)["normalized_performance"]
+    moved = runner.replace(agent=runner.agent.replace(
+        averaged_actor=jax.tree.map(lambda x: x + 1.0, runner.agent.averaged_actor)))
+    other = jax.jit(fns.evaluate)(moved, key, params)["normalized_performance"]
+    assert not np.allclose(np.asarray(same), np.asarray(other))

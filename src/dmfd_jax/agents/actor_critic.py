@@ -96,7 +96,8 @@ def make_actor_critic(config: AgentConfig, action_dim: int, use_image: bool) -> 
                           target_critic_params=critic_params, actor_opt_state=actor_tx.init(actor_params),
                           critic_opt_state=critic_tx.init(critic_params), log_alpha=log_alpha,
                           alpha_opt_state=alpha_tx.init(log_alpha), steps=jnp.zeros((), jnp.int32),
-                          aux=aux_loss.init(kw, actor_params))
+                          aux=aux_loss.init(kw, actor_params),
+                          averaged_actor=actor_params if c.actor_ema > 0 else None)
 
     def critic_step(state: AgentState, batch: Transition, next_views, obs_views, k_next):
         """y = r + gamma (1 - d) min Q'(s', a'), a' ~ pi(.|s') of the current actor (DrQ: averaged over
@@ -190,7 +191,11 @@ def make_actor_critic(config: AgentConfig, action_dim: int, use_image: bool) -> 
         else:
             slow, m_actor = every_k_slow_step(state.steps, *operands)
 
-        new = AgentState(actor_params=actor_encoder.sync(slow.actor_params, critic_params),
+        actor_params = actor_encoder.sync(slow.actor_params, critic_params)
+        averaged = state.averaged_actor
+        if averaged is not None:
+            averaged = optax.incremental_update(actor_params, averaged, c.actor_ema)
+        new = AgentState(actor_params=actor_params, averaged_actor=averaged,
                          critic_params=critic_params, target_critic_params=slow.target_critic_params,
                          actor_opt_state=slow.actor_opt_state, critic_opt_state=critic_opt_state,
                          log_alpha=slow.log_alpha, alpha_opt_state=slow.alpha_opt_state, steps=state.steps + 1,

@@ -53,14 +53,19 @@ def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agen
         params = set_state_norm(actor.init(key, obs), obs.state if states is None else states)
         return AgentState(actor_params=params, critic_params=zero, target_critic_params=zero,
                           actor_opt_state=tx.init(params), critic_opt_state=zero, log_alpha=zero,
-                          alpha_opt_state=zero, steps=jnp.zeros((), jnp.int32), aux=zero)
+                          alpha_opt_state=zero, steps=jnp.zeros((), jnp.int32), aux=zero,
+                          averaged_actor=params if c.actor_ema > 0 else None)
 
     def update(state: AgentState, batch: Transition, key) -> tuple[AgentState, dict]:
         del key
         (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(state.actor_params, batch)
         upd, opt_state = tx.update(g, state.actor_opt_state, state.actor_params)
         params = optax.apply_updates(state.actor_params, upd)
-        return state.replace(actor_params=params, actor_opt_state=opt_state, steps=state.steps + 1), m
+        averaged = state.averaged_actor
+        if averaged is not None:
+            averaged = optax.incremental_update(params, averaged, c.actor_ema)
+        return state.replace(actor_params=params, actor_opt_state=opt_state, steps=state.steps + 1,
+                             averaged_actor=averaged), m
 
     return Agent(init=init, act=make_act(actor), update=update, actor=actor, critic=None, config=config)
 
@@ -84,4 +89,5 @@ def bc_pretrain(agent: Agent, state: AgentState, demos: Transition, key) -> tupl
 
     carry = (state.actor_params, tx.init(state.actor_params))
     (params, _), m = jax.lax.scan(step, carry, jax.random.split(key, c.bc_pretrain_steps))
-    return state.replace(actor_params=params), jax.tree.map(lambda x: x[-1], m)
+    averaged = None if state.averaged_actor is None else params  # the average starts from the pre-trained actor
+    return state.replace(actor_params=params, averaged_actor=averaged), jax.tree.map(lambda x: x[-1], m)

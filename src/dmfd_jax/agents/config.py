@@ -72,6 +72,10 @@ class AgentConfig:
     """Upper bound of log sigma (see log_std_min)."""
     compute_dtype: str | None = None
     """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
+    actor_ema: float | None = None
+    """Polyak rate of an averaged copy of the actor, updated after every actor step, that evaluations, GIFs and
+    saved policies use instead of the last iterate (0: off, the paper's; the behaviour policy is always the
+    trained actor). Averaging the last ~1/actor_ema iterates smooths the SGD noise of a short, demo-driven run."""
     obs_norm: bool | None = None
     """Standardise the reduced state (actor and critics) by the demo rows' mean and std, fixed at init (the
     paper feeds raw coordinates; the 'cpu' budget turns this on: a centimetre is then a visible input change)."""
@@ -128,6 +132,7 @@ AGENT_DEFAULTS: dict = dict(
     log_std_min=-6.0,
     log_std_max=0.0,
     compute_dtype="float32",
+    actor_ema=0.0,
     obs_norm=False,
     objective="rl",
     bc_loss="mse",
@@ -234,6 +239,8 @@ def check_agent_config(c: AgentConfig) -> None:
         raise ValueError(f"gamma must be in (0, 1], got {c.gamma}")
     if not 0.0 < c.tau <= 1.0:
         raise ValueError(f"tau must be in (0, 1], got {c.tau}")
+    if not 0.0 <= c.actor_ema <= 1.0:
+        raise ValueError(f"actor_ema must be in [0, 1] (0: off), got {c.actor_ema}")
     for name in ("hidden_dim", "batch_size", "feature_dim", "encoder_channels", "actor_update_every"):
         if getattr(c, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")

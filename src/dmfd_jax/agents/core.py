@@ -29,6 +29,14 @@ class AgentState:
     steps: jnp.ndarray
     aux: Any = None
     """CURL: dict(w, w_opt_state, key_encoder); a [] float32 placeholder otherwise (keeps checkpoints simple)."""
+    averaged_actor: Any = None
+    """AgentConfig.actor_ema > 0: the Polyak-averaged actor parameters the policy is evaluated with; None (no
+    leaves, so checkpoints without it keep their layout) otherwise."""
+
+
+def policy_params(state: AgentState):
+    """The actor parameters a run evaluates, renders and saves: the averaged actor where there is one."""
+    return state.actor_params if state.averaged_actor is None else state.averaged_actor
 
 
 class Agent(NamedTuple):

@@ -55,7 +55,7 @@ from .config import (  # noqa: F401  (re-exported: the agent's public names)
     check_agent_config,
     resolve_agent_config,
 )
-from .core import Agent, AgentState  # noqa: F401  (re-exported)
+from .core import Agent, AgentState, policy_params  # noqa: F401  (re-exported)
 
 
 def make_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agent:

@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 from .. import env as env_lib
-from ..agents.dmfd import ALGOS, AgentConfig, make_agent
+from ..agents.dmfd import ALGOS, AgentConfig, make_agent, policy_params
 from ..provenance import device_info
 from ..training import loop as loop_lib
 from ..training import trainer as trainer_lib
@@ -359,7 +359,7 @@ def run_sweep(s: SweepConfig, command: str | None = None, log=print) -> SweepRes
         results["methods"][name] = rec
         runs[rk] = name
         agent = make_agent(c.agent, env.action_dim, c.obs_mode == "image")
-        policies[name] = Policy(agent=agent, actor_params=out.runner.agent.actor_params, env=final_env, params=params)
+        policies[name] = Policy(agent=agent, actor_params=policy_params(out.runner.agent), env=final_env, params=params)
         st = rec["stats"]
         log(f"[sweep] {name}: p_hat(H) {st['mean']:.3f} ± {st['std']:.3f}, median {st['median']:.3f} "
             f"[{st['q25']:.3f}, {st['q75']:.3f}] over {s.num_seeds} x {s.final_eval_episodes}; {rec['wall_s']:.1f} s")

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from ..agents.dmfd import policy_params
 from ..stats import describe as episode_stats
 from ..types import Transition
 from .config import RESUMABLE_FIELDS, TrainConfig, config_from_dict, config_to_dict, num_chunks
@@ -164,7 +165,7 @@ def train(config: TrainConfig, env, params, demos: Transition | None, *, eval_en
         if progress_fn is not None:
             progress_fn(steps, m)
         if checkpointer is not None and (_crossed(prev, steps, c.checkpoint_every) or last):
-            checkpointer.save(steps, runner, config_to_dict(c), policy=runner.agent.actor_params)
+            checkpointer.save(steps, runner, config_to_dict(c), policy=policy_params(runner.agent))
     if logger is not None:
         logger.finish()
     return TrainResult(runner=runner, history=history, chunks_done=chunks_done, metrics=m)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ..agents import losses
-from ..agents.dmfd import ALGOS, AgentState, agent_augments, make_agent
+from ..agents.dmfd import ALGOS, AgentState, agent_augments, make_agent, policy_params
 from ..data.buffer import BufferState, make_buffer
 from ..types import TimeStep, Transition
 from .config import RESUMABLE_FIELDS, TrainConfig, check_config, config_to_dict
@@ -254,7 +254,7 @@ def make_train(config: TrainConfig, env, params, demos: Transition | None, eval_
         return runner, metrics
 
     def evaluate(runner: RunnerState, key, params):
-        policy = lambda obs, k: agent.act(runner.agent.actor_params, obs)  # noqa: E731  (deterministic: mean)
+        policy = lambda obs, k: agent.act(policy_params(runner.agent), obs)  # noqa: E731  (deterministic: mean)
         return evaluate_policy(eval_env, params, policy, key)
 
     return Train(init=init, train_chunk=train_chunk, evaluate=evaluate, agent=agent, config=c)
