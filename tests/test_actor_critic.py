@@ -136,8 +136,9 @@ def test_averaged_actor_is_the_polyak_average_the_policy_uses(algo):
 
     b = image_batch()
     batch = b.replace(obs=b.obs.replace(image=None), next_obs=b.next_obs.replace(image=None))
-    base = resolve_agent_config(AgentConfig(hidden_dim=16, batch_size=8), algo)
-    assert base.actor_ema == 0.0
+    base = resolve_agent_config(AgentConfig(hidden_dim=16, batch_size=8, obs_norm=True), algo)
+    assert base.actor_ema == 0.0 and "obs_norm" in make_agent(base, 2, False).init(
+        jax.random.PRNGKey(0), image_batch().obs.replace(image=None)).actor_params
     off = make_agent(base, 2, False)
     s_off = off.init(jax.random.PRNGKey(0), batch.obs)
     assert s_off.averaged_actor is None and policy_params(s_off) is s_off.actor_params
@@ -150,6 +151,9 @@ def test_averaged_actor_is_the_polyak_average_the_policy_uses(algo):
     want = jax.tree.map(lambda a0, a1, a2: 0.25 * a2 + 0.75 * (0.25 * a1 + 0.75 * a0),
                         s0.actor_params, s1.actor_params, s2.actor_params)
     _leaves_equal(s2.averaged_actor, want, rtol=1e-5, atol=1e-7)
+    for k in s2.actor_params:  # obs_norm's constants are copied, not averaged: rounding cannot move them
+        if k != "params":
+            _leaves_equal(s2.averaged_actor[k], s2.actor_params[k])
     assert policy_params(s2) is s2.averaged_actor
     assert not all(np.allclose(np.asarray(x), np.asarray(y))
                    for x, y in zip(jax.tree.leaves(s2.averaged_actor), jax.tree.leaves(s2.actor_params), strict=True))

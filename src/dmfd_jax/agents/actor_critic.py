@@ -21,7 +21,7 @@ from flax import struct
 from ..types import Observation, Transition
 from . import losses
 from .config import AgentConfig, agent_augments
-from .core import Agent, AgentState, compute_dtype, make_act, make_actor
+from .core import Agent, AgentState, average_actor, compute_dtype, make_act, make_actor
 from .extensions import critic_encoder, curl, no_aux_loss, own_encoder, shift_views
 from .networks import ImageEncoder, TwinCritic, set_state_norm
 
@@ -192,10 +192,8 @@ def make_actor_critic(config: AgentConfig, action_dim: int, use_image: bool) -> 
             slow, m_actor = every_k_slow_step(state.steps, *operands)
 
         actor_params = actor_encoder.sync(slow.actor_params, critic_params)
-        averaged = state.averaged_actor
-        if averaged is not None:
-            averaged = optax.incremental_update(actor_params, averaged, c.actor_ema)
-        new = AgentState(actor_params=actor_params, averaged_actor=averaged,
+        new = AgentState(actor_params=actor_params,
+                         averaged_actor=average_actor(state.averaged_actor, actor_params, c.actor_ema),
                          critic_params=critic_params, target_critic_params=slow.target_critic_params,
                          actor_opt_state=slow.actor_opt_state, critic_opt_state=critic_opt_state,
                          log_alpha=slow.log_alpha, alpha_opt_state=slow.alpha_opt_state, steps=state.steps + 1,

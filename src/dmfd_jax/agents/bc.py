@@ -18,7 +18,7 @@ import optax
 from ..types import Observation, Transition
 from . import losses
 from .config import AgentConfig
-from .core import Agent, AgentState, make_act, make_actor
+from .core import Agent, AgentState, average_actor, make_act, make_actor
 from .networks import Actor, set_state_norm
 
 
@@ -61,11 +61,8 @@ def make_bc_agent(config: AgentConfig, action_dim: int, use_image: bool) -> Agen
         (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(state.actor_params, batch)
         upd, opt_state = tx.update(g, state.actor_opt_state, state.actor_params)
         params = optax.apply_updates(state.actor_params, upd)
-        averaged = state.averaged_actor
-        if averaged is not None:
-            averaged = optax.incremental_update(params, averaged, c.actor_ema)
         return state.replace(actor_params=params, actor_opt_state=opt_state, steps=state.steps + 1,
-                             averaged_actor=averaged), m
+                             averaged_actor=average_actor(state.averaged_actor, params, c.actor_ema)), m
 
     return Agent(init=init, act=make_act(actor), update=update, actor=actor, critic=None, config=config)
 

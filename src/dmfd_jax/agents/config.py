@@ -73,7 +73,7 @@ class AgentConfig:
     compute_dtype: str | None = None
     """Matmul/conv dtype: float32, or bfloat16 for mixed precision on a GPU (params stay float32)."""
     actor_ema: float | None = None
-    """Polyak rate of an averaged copy of the actor, updated after every actor step, that evaluations, GIFs and
+    """Polyak rate of an averaged copy of the actor, updated after every gradient step, that evaluations, GIFs and
     saved policies use instead of the last iterate (0: off, the paper's; the behaviour policy is always the
     trained actor). Averaging the last ~1/actor_ema iterates smooths the SGD noise of a short, demo-driven run."""
     obs_norm: bool | None = None

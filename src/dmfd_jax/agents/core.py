@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from ..types import Observation
@@ -32,6 +33,14 @@ class AgentState:
     averaged_actor: Any = None
     """AgentConfig.actor_ema > 0: the Polyak-averaged actor parameters the policy is evaluated with; None (no
     leaves, so checkpoints without it keep their layout) otherwise."""
+
+
+def average_actor(averaged, actor_params, rate: float):
+    """The averaged actor one gradient step on (``averaged`` None: no average, None back). Only the trained
+    collection is averaged; the others (obs_norm's fixed constants) are copied, so rounding cannot move them."""
+    if averaged is None:
+        return None
+    return {k: optax.incremental_update(v, averaged[k], rate) if k == "params" else v for k, v in actor_params.items()}
 
 
 def policy_params(state: AgentState):
