@@ -54,6 +54,17 @@ def test_the_rope_and_cloth_fold_cpu_budgets_give_dmfd_awacs_offline_phase_only(
     assert oew(offline_entropy_weight=0.1) == 0.1  # the user's value wins
 
 
+def test_cloth_folds_cpu_budget_evaluates_the_averaged_actor_for_every_algo():
+    def ema(env="cloth_fold", algo="dmfd", budget="cpu", **kw):
+        return resolve_config(TrainConfig(env=env, algo=algo, budget=budget, **kw)).agent.actor_ema
+
+    assert ema() == ema(algo="awac") == ema(algo="sac_lfd") == 0.002  # one budget for the methods compared
+    assert ema(budget="paper") == 0.0 and ema(env="cloth_fold_diag") == 0.0 and ema(env="straighten_rope") == 0.0
+    assert ema(agent=AgentConfig(actor_ema=0.0)) == 0.0  # the user's value wins
+    # the budget's other agent values still apply beside the per-task one
+    assert resolve_config(TrainConfig(env="cloth_fold", budget="cpu")).agent.hidden_dim == 256
+
+
 def test_an_unresolved_agent_config_is_refused():
     from dmfd_jax.agents.dmfd import make_agent
 

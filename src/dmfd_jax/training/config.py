@@ -185,8 +185,12 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
 # (wider networks, larger batches, more updates or demos, moved demo copies, another actor learning rate or
 # weight decay, an expert with a flag zone or a height tolerance on its grasp did not hold up on the held-out
 # seeds or were not better: experiments/results/learning_cpu_cloth_fold_variants.json).
+# Its policy is the actor averaged over its last updates (actor_ema 0.002: about the last 500 of the offline
+# phase's), not the last iterate: of the settings tried, the second that scored more on both the budget's seeds
+# and the held-out ones (learning_cpu_cloth_fold_variants.json, ema2_s0 / ema2_s1), so part of the seeds' spread
+# was the last iterate's SGD noise.
 _CPU_CLOTH_FOLD = dict(_CPU_CLOTH_DIAG, eval_episodes=10, demo_episodes=128, demo_batch=128,
-                       offline_entropy_weight=0.0)
+                       offline_entropy_weight=0.0, agent=dict(actor_ema=0.002))
 # Straighten Rope: its grasps and pulls take a few steps of each demo (the rest is holding the rope straight), so
 # the policy's approach generalises only from many demos; DART noise on the holding pickers alone shows the expert
 # pulling the rope back into shape after a perturbed move (noise on the approach makes the grasp miss). As on the
@@ -217,8 +221,9 @@ def budget_values(config: TrainConfig) -> dict:
     if resolve_budget(config.budget) == "paper":
         return {}
     learning = {} if config.env in PROBE_ENVS else CPU_LEARNING
-    return {**CPU_BUDGET, **learning, **CPU_BUDGET_PER_ENV.get(config.env, {}),
-            "agent": {**CPU_BUDGET["agent"], **learning.get("agent", {})}}
+    per_env = CPU_BUDGET_PER_ENV.get(config.env, {})
+    return {**CPU_BUDGET, **learning, **per_env,
+            "agent": {**CPU_BUDGET["agent"], **learning.get("agent", {}), **per_env.get("agent", {})}}
 
 
 def resolve_budget(budget: str) -> str:
