@@ -181,7 +181,7 @@ _CPU_CLOTH_DIAG = dict(total_env_steps_state=100, chunk_env_steps=100, demo_epis
 # and generalising over the starts became the limit (64 demos scored less, 20,000 offline updates less still:
 # experiments/results/learning_cpu_grasp_hold_cloth_fold.json).
 # Its offline phase is AWAC's (offline_entropy_weight 0), as the rope's: it scored more than with the entropy
-# term both on the budget's seeds and on the held-out ones of --seed 1, the one change of those tried that did
+# term both on the budget's seeds and on the held-out ones of --seed 1, the first change of those tried that did
 # (wider networks, larger batches, more updates or demos, moved demo copies, another actor learning rate or
 # weight decay, an expert with a flag zone or a height tolerance on its grasp did not hold up on the held-out
 # seeds or were not better: experiments/results/learning_cpu_cloth_fold_variants.json).
