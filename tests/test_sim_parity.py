@@ -82,8 +82,9 @@ def test_rope_parity_grasp_pull():
     assert err <= ROPE_TOL, f"Warp vs JAX max |dx| = {err:.3g} m"
 
 
-@pytest.mark.gpu
-def test_cloth_parity_on_gpu():
+def gpu_parity_error() -> float:
+    """Max |dx| (m) between the Warp and JAX trajectories of the folded cloth on the first GPU (also run by the
+    fast-math test's child process, under its own module options)."""
     import jax
 
     gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
@@ -93,7 +94,12 @@ def test_cloth_parity_on_gpu():
     model, state, acts = jax.device_put((model, state, acts), gpu)
     _, tw = sim.rollout(model, state, acts, cfg, "warp")
     _, tj = sim.rollout(model, state, acts, cfg, "jax")
-    assert float(jnp.max(jnp.abs(tw - tj))) <= TOL
+    return float(jnp.max(jnp.abs(tw - tj)))
+
+
+@pytest.mark.gpu
+def test_cloth_parity_on_gpu():
+    assert gpu_parity_error() <= TOL
 
 
 def test_grid_and_brute_force_self_collision_search_agree():
@@ -295,21 +301,13 @@ def test_fast_math_setting_is_checked_and_reaches_every_kernel_module(monkeypatc
 
 
 FAST_MATH_CHILD = """
-import dataclasses, sys
-import jax, jax.numpy as jnp, numpy as np, warp as wp
+import sys
+import warp as wp
 sys.path.insert(0, "tests")
-import scenes
-from dmfd_jax import sim
 from dmfd_jax.sim import kernels
+from test_sim_parity import gpu_parity_error
 assert wp.get_module(kernels.__name__).options["fast_math"] is True
-gpu = [d for d in jax.devices() if d.platform == "gpu"][0]
-cfg = dataclasses.replace(scenes.TEST_CLOTH, steps_per_action=5)
-model, state = scenes.folded_cloth(num_envs=4)
-acts = jnp.asarray(scenes.actions(5, 4, 1, (0.2, 0.5, 0.1, 1.0)))
-model, state, acts = jax.device_put((model, state, acts), gpu)
-_, tw = sim.rollout(model, state, acts, cfg, "warp")
-_, tj = sim.rollout(model, state, acts, cfg, "jax")
-print(float(jnp.max(jnp.abs(tw - tj))))
+print(gpu_parity_error())
 """
 
 
