@@ -12,6 +12,7 @@ not depend on thread scheduling.
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any
 
 import warp as wp
@@ -20,6 +21,10 @@ from ..warp_bridge import kernel_module_options
 
 # no adjoints (nothing differentiates through these kernels); fast math only when asked for
 wp.set_module_options(kernel_module_options())
+# EXPERIMENT, to be replaced by the measured choice: DMFD_WARP_SOLVE_BLOCKS=k asks CUDA to fit k 256-thread
+# blocks of the solve pass on one SM (a register cap: the same instructions, so the same result)
+_SB = int(os.environ.get("DMFD_WARP_SOLVE_BLOCKS", "0"))
+SOLVE_BOUNDS = (256, _SB) if _SB else None
 
 EPS = wp.constant(1e-9)
 CONTACT_TOL = wp.constant(1e-4)
@@ -142,6 +147,20 @@ def picker_kernel(
             q[e, h] = wp.vec3(x[0], wp.max(x[1], contact_radius[e]), x[2])
         picker_q[e, p] = new
         held[e, p] = h
+
+
+@wp.kernel
+def free_inv_mass_kernel(
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    w: wp.array2d(dtype=float),
+):
+    """w <- eff_w: the inverse masses with the held particles' set to 0, once per simulator step
+    (``held`` changes only in picker_kernel). The per-particle kernels after it get ``w`` as their
+    inverse masses and an empty ``held`` (no columns), so each of their eff_w calls is one load
+    instead of a loop over the pickers: the same values, so the same result bit for bit."""
+    e, i = wp.tid()
+    w[e, i] = eff_w(inv_mass, held, e, i)
 
 
 @wp.func
@@ -621,7 +640,7 @@ def solve_particle(
     return p
 
 
-@wp.kernel
+@wp.kernel(launch_bounds=SOLVE_BOUNDS)
 def solve_kernel(
     x: wp.array2d(dtype=wp.vec3),
     x0: wp.array2d(dtype=wp.vec3),

@@ -54,24 +54,25 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
         q: _A2V, qd: _A2V, picker_q: _A2V, held: _A2I,
         x0: _A2V, xa: _A2V, cand: _A3I, cand_d: _A3F,
         g_origin: _A1V, g_cell: _A1F, g_dims: _A2I, g_count: _A2I, g_start: _A2I,
-        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I, q_start: _A2V, lam: _A3F, valence: _A2F,
+        g_pcell: _A2I, g_slot: _A2I, g_order: _A2I, q_start: _A2V, lam: _A3F, valence: _A2F, w_free: _A2F,
     ):
         # every argument has the env axis first: CPU steps split the batch over threads
         warp_bridge.over_env_slices(step_envs, (
             rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
             picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
             q, qd, picker_q, held, x0, xa, cand, cand_d,
-            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence),
+            g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence, w_free),
             parallel=not fused)  # the fused kernels are tile kernels (see over_env_slices)
 
     def step_envs(
         rest, stiffness, contact_radius, self_radius, box_center, box_half, picker_radius, pick_distance,
         picker_low, picker_high, q_in, qd_in, inv_mass, picker_in, held_in, action,
         q, qd, picker_q, held, x0, xa, cand, cand_d,
-        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence,
+        g_origin, g_cell, g_dims, g_count, g_start, g_pcell, g_slot, g_order, q_start, lam, valence, w_free,
     ):
         num_envs, n = q_in.shape[0], q_in.shape[1]
         dims = (num_envs, n)
+        no_held = wp.empty((num_envs, 0), dtype=wp.int32, device=q.device)  # no columns: no allocation
         wp.copy(q, q_in)
         wp.copy(qd, qd_in)
         wp.copy(picker_q, picker_in)
@@ -86,6 +87,8 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                       inputs=[action, pick_distance, picker_low, picker_high, contact_radius, inv_mass,
                               box_center, box_half, cfg.picker_speed],
                       outputs=[q, picker_q, held])
+            # the particles' inverse masses with the held ones' zeroed: what every kernel below reads
+            wp.launch(K.free_inv_mass_kernel, dim=dims, inputs=[inv_mass, held], outputs=[w_free])
             # SELF-COLLISION LIST (once per simulator step)
             if use_self and cfg.self_search == "brute":
                 wp.launch(K.candidates_kernel, dim=dims,
@@ -107,7 +110,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             if cfg.step_sleep_speed > 0.0:
                 wp.copy(q_start, q)
             if fused:
-                launch_substeps(num_envs, [inv_mass, held, rest, stiffness, cand, self_radius, use_self,
+                launch_substeps(num_envs, [w_free, no_held, rest, stiffness, cand, self_radius, use_self,
                                            cfg.self_friction, nx, ny, cfg.relaxation, contact_radius, box_center,
                                            box_half, picker_q, picker_radius, gdt, damp, dt, cfg.friction,
                                            cfg.substep_sleep_speed, cfg.max_speed, cfg.substeps, cfg.iterations],
@@ -115,7 +118,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
-                          inputs=[inv_mass, held, qd, gdt, damp, dt], outputs=[x0, q])
+                          inputs=[w_free, no_held, qd, gdt, damp, dt], outputs=[x0, q])
                 # SOLVE (Jacobi ping-pong between q and xa)
                 src, dst = q, xa
                 if xpbd:
@@ -124,36 +127,36 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                     if gs:
                         for launch_dims, args in colours:
                             wp.launch(K.xpbd_gs_kernel, dim=(num_envs, *launch_dims),
-                                      inputs=[src, inv_mass, held, rest, stiffness, nx, ny, *args], outputs=[lam])
+                                      inputs=[src, w_free, no_held, rest, stiffness, nx, ny, *args], outputs=[lam])
                         wp.launch(K.xpbd_gs_contacts_kernel, dim=dims,
-                                  inputs=[src, x0, inv_mass, held, cand, self_radius, use_self, cfg.self_friction,
+                                  inputs=[src, x0, w_free, no_held, cand, self_radius, use_self, cfg.self_friction,
                                           cfg.relaxation, contact_radius, box_center, box_half, picker_q,
                                           picker_radius],
                                   outputs=[dst])
                     elif xpbd:
                         wp.launch(K.solve_xpbd_kernel, dim=dims,
-                                  inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
+                                  inputs=[src, x0, w_free, no_held, rest, stiffness, cand, self_radius,
                                           use_self, cfg.self_friction, nx, ny, cfg.relaxation, a_stretch,
                                           a_shear, a_bend, contact_radius, box_center, box_half, picker_q,
                                           picker_radius, valence],
                                   outputs=[lam, dst])
                     else:
                         wp.launch(K.solve_kernel, dim=dims,
-                                  inputs=[src, x0, inv_mass, held, rest, stiffness, cand, self_radius,
+                                  inputs=[src, x0, w_free, no_held, rest, stiffness, cand, self_radius,
                                           use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
                                           box_center, box_half, picker_q, picker_radius],
                                   outputs=[dst])
                     src, dst = dst, src
                 # FINALIZE (reads src, writes q and qd element-wise: in place is safe)
                 wp.launch(K.finalize_kernel, dim=dims,
-                          inputs=[x0, src, inv_mass, held, contact_radius, box_center, box_half,
+                          inputs=[x0, src, w_free, no_held, contact_radius, box_center, box_half,
                                   gdt, damp, dt, cfg.friction, cfg.substep_sleep_speed, cfg.max_speed],
                           outputs=[q, qd])
             if cfg.step_sleep_speed > 0.0:
                 wp.launch(K.step_sleep_kernel, dim=dims,
-                          inputs=[q_start, inv_mass, held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
+                          inputs=[q_start, w_free, no_held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
 
-    return warp_bridge.callable_(env_step, num_outputs=19, graph_mode=graph_mode)
+    return warp_bridge.callable_(env_step, num_outputs=20, graph_mode=graph_mode)
 
 
 def grid_launch(serial, block, num_envs: int, inputs: list, outputs: list, block_dim: int):
@@ -222,7 +225,7 @@ def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
             "g_pcell": (e, gn), "g_slot": (e, gn), "g_order": (e, gn),
             "q_start": (e, n) if cfg.step_sleep_speed > 0.0 else (e, 1),
             "lam": ((e, n, NUM_XPBD_GS_SLOTS if gs else NUM_XPBD_SLOTS) if cfg.solver == "xpbd" else (e, 1, 1)),
-            "valence": (e, n) if cfg.solver == "xpbd" and not gs else (e, 1)}
+            "valence": (e, n) if cfg.solver == "xpbd" and not gs else (e, 1), "w_free": (e, n)}
     out = fn(
         model.rest, model.stiffness, model.contact_radius, model.self_radius,
         model.box_center, model.box_half, model.picker_radius, model.pick_distance,

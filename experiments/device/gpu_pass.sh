@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# The cloth solver before and after a change, side by side in one device command after .devwarp/b/unpack.sh
+# (issue 15). The tree before the change travels as an ignored folder (git archive OLD_COMMIT src tests
+# experiments | tar -x -C .devwarp/old; carry .devwarp/old):
+#   OLD_COMMIT=<sha> COMMIT=<sha> VARIANTS="new:DMFD_X=1 ..." bash experiments/device/gpu_pass.sh
+# 1. trajectories.py on the GPU for each tree / variant, compared bit for bit with the old tree's;
+# 2. bench_sim.py (cloth, Warp, block grid) at B = 1 and 1,024 for each;
+# 3. Nsight Compute on two solve passes at B = 1,024 of each variant (registers, occupancy, issue rate).
+# A variant is NAME[:VAR=VALUE,...]: environment settings for that run of the current tree.
+set -uo pipefail
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+OLD=${OLD:-.devwarp/old}
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:8}]" | cut -c1-160; }
+# run NAME CMD...: in the old tree for NAME=old, else in this one under the variant's settings
+run() {
+  local name=$1; shift
+  if [[ $name == old ]]; then
+    (cd "$OLD" && PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${OLD_COMMIT:-old} "$@")
+  else
+    local sets=${SETS[$name]:-}
+    (export PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${COMMIT:-unknown}; for kv in ${sets//,/ }; do export "$kv"; done; "$@")
+  fi
+}
+declare -A SETS; NAMES=(old)
+for v in ${VARIANTS:-new}; do NAMES+=("${v%%:*}"); [[ $v == *:* ]] && SETS[${v%%:*}]=${v#*:}; done
+T=$PWD/experiments/device/trajectories.py
+for name in "${NAMES[@]}"; do
+  lim 150 run "$name" python3 "$T" "/tmp/traj_$name.npz" 2>&1 | tail -n 1 | cut -c1-200
+  [[ $name != old ]] && python3 "$T" --compare /tmp/traj_old.npz "/tmp/traj_$name.npz" | tail -n 4
+done
+for name in "${NAMES[@]}"; do
+  lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
+    --grid-blocks 256 --repeats 5 --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
+done
+for name in "${NAMES[@]}"; do
+  lim 150 run "$name" ncu --clock-control none -k regex:solve_kernel -c 1 --launch-skip 700 --section Occupancy \
+    --section LaunchStats --section ComputeWorkloadAnalysis --section InstructionStats --section SchedulerStats \
+    python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1024 --grid-blocks 256 --min-time 0.2 \
+    --repeats 1 --out /tmp/ncu.json > "$OUT/ncu_$name.txt" 2>&1
+  echo "$name: $(grep -E 'Registers Per|Achieved Occupancy|Issue Slots Busy|Executed Instructions  ' "$OUT/ncu_$name.txt" \
+    | awk '{print $NF}' | paste -sd' ') (registers, issue busy %, instructions, achieved occupancy %)"
+done
