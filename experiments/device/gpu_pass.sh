@@ -12,15 +12,16 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 OLD=${OLD:-.devwarp/old}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:8}]" | cut -c1-160; }
+# lim SECONDS run NAME CMD...: the command under a time limit (timeout cannot run a shell function: run applies it)
+lim() { local t=$1; shift; TL=$t "$@"; echo "[rc=$? ${*:1:8}]" | cut -c1-160; }
 # run NAME CMD...: in the old tree for NAME=old, else in this one under the variant's settings
 run() {
   local name=$1; shift
   if [[ $name == old ]]; then
-    (cd "$OLD" && PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${OLD_COMMIT:-old} "$@")
+    (cd "$OLD" && PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${OLD_COMMIT:-old} timeout "${TL:-150}" "$@")
   else
     local sets=${SETS[$name]:-}
-    (export PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${COMMIT:-unknown}; for kv in ${sets//,/ }; do export "$kv"; done; "$@")
+    (export PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${COMMIT:-unknown}; for kv in ${sets//,/ }; do export "$kv"; done; timeout "${TL:-150}" "$@")
   fi
 }
 declare -A SETS; NAMES=(old)
