@@ -35,7 +35,7 @@ for name in "${NAMES[@]}"; do
   lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
     --grid-blocks 256 --repeats 5 --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
 done
-for name in "${NAMES[@]}"; do
+for name in ${NCU_VARIANTS:-${NAMES[@]}}; do
   lim 150 run "$name" ncu --clock-control none -k regex:solve_kernel -c 1 --launch-skip 700 --section Occupancy \
     --section LaunchStats --section ComputeWorkloadAnalysis --section InstructionStats --section SchedulerStats \
     python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1024 --grid-blocks 256 --min-time 0.2 \
@@ -43,3 +43,5 @@ for name in "${NAMES[@]}"; do
   echo "$name: $(grep -E 'Registers Per|Achieved Occupancy|Issue Slots Busy|Executed Instructions  ' "$OUT/ncu_$name.txt" \
     | awk '{print $NF}' | paste -sd' ') (registers, issue busy %, instructions, achieved occupancy %)"
 done
+# one file back for all the records (the device returns at most 8)
+(cd "$OUT" && tar czf pass.tgz pass_*.json ncu_*.txt && rm -f pass_*.json ncu_*.txt)

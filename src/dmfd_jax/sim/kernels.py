@@ -23,8 +23,10 @@ from ..warp_bridge import kernel_module_options
 wp.set_module_options(kernel_module_options())
 # EXPERIMENT, to be replaced by the measured choice: DMFD_WARP_SOLVE_BLOCKS=k asks CUDA to fit k 256-thread
 # blocks of the solve pass on one SM (a register cap: the same instructions, so the same result)
-_SB = int(os.environ.get("DMFD_WARP_SOLVE_BLOCKS", "0"))
+_SB = int(os.environ.get("DMFD_WARP_SOLVE_BLOCKS", "4"))
 SOLVE_BOUNDS = (256, _SB) if _SB else None
+EXP = os.environ.get("DMFD_EXP", "")
+GRID_CAND_BOUNDS = (256, 4) if "gc4" in EXP else ((256, 3) if "gc3" in EXP else None)
 
 EPS = wp.constant(1e-9)
 CONTACT_TOL = wp.constant(1e-4)
@@ -370,7 +372,7 @@ def grid_scatter_kernel(
     order[e, start[e, pcell[e, i]] + slot[e, i]] = i
 
 
-@wp.kernel
+@wp.kernel(launch_bounds=GRID_CAND_BOUNDS)
 def grid_candidates_kernel(
     q: wp.array2d(dtype=wp.vec3),
     self_radius: wp.array(dtype=float),
@@ -665,6 +667,38 @@ def solve_kernel(
     """One Jacobi pass: stencil distance constraints and self-collision, averaged (FleX local
     relaxation), then contact projection."""
     e, i = wp.tid()
+    x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
+                                 nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
+                                 e, e, i)
+
+
+@wp.kernel(launch_bounds=SOLVE_BOUNDS)
+def solve_flat_kernel(
+    x: wp.array2d(dtype=wp.vec3),
+    x0: wp.array2d(dtype=wp.vec3),
+    inv_mass: wp.array2d(dtype=float),
+    held: wp.array2d(dtype=wp.int32),
+    rest: wp.array2d(dtype=float),
+    stiffness: wp.array2d(dtype=float),
+    cand: wp.array3d(dtype=wp.int32),
+    self_radius: wp.array(dtype=float),
+    use_self: int,
+    self_friction: float,
+    nx: int,
+    ny: int,
+    relaxation: float,
+    contact_radius: wp.array(dtype=float),
+    box_center: wp.array2d(dtype=wp.vec3),
+    box_half: wp.array2d(dtype=wp.vec3),
+    picker_q: wp.array2d(dtype=wp.vec3),
+    picker_radius: wp.array(dtype=float),
+    x_out: wp.array2d(dtype=wp.vec3),
+):
+    """EXPERIMENT: solve_kernel on a 1-D launch of E x N threads (32-bit index split)."""
+    t = wp.tid()
+    n = nx * ny
+    e = t // n
+    i = t - e * n
     x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
                                  nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
                                  e, e, i)

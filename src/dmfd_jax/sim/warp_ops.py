@@ -118,7 +118,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
-                          inputs=[w_free, no_held, qd, gdt, damp, dt], outputs=[x0, q])
+                          inputs=[w_free, no_held, qd, gdt, damp, dt], outputs=[x0, q], block_dim=64 if "t64" in K.EXP else 256)
                 # SOLVE (Jacobi ping-pong between q and xa)
                 src, dst = q, xa
                 if xpbd:
@@ -141,17 +141,18 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                           picker_radius, valence],
                                   outputs=[lam, dst])
                     else:
-                        wp.launch(K.solve_kernel, dim=dims,
+                        wp.launch(K.solve_flat_kernel if "1d" in K.EXP else K.solve_kernel,
+                                  dim=num_envs * n if "1d" in K.EXP else dims,
                                   inputs=[src, x0, w_free, no_held, rest, stiffness, cand, self_radius,
                                           use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
                                           box_center, box_half, picker_q, picker_radius],
-                                  outputs=[dst])
+                                  outputs=[dst], block_dim=64 if "t64" in K.EXP else 256)
                     src, dst = dst, src
                 # FINALIZE (reads src, writes q and qd element-wise: in place is safe)
                 wp.launch(K.finalize_kernel, dim=dims,
                           inputs=[x0, src, w_free, no_held, contact_radius, box_center, box_half,
                                   gdt, damp, dt, cfg.friction, cfg.substep_sleep_speed, cfg.max_speed],
-                          outputs=[q, qd])
+                          outputs=[q, qd], block_dim=64 if "t64" in K.EXP else 256)
             if cfg.step_sleep_speed > 0.0:
                 wp.launch(K.step_sleep_kernel, dim=dims,
                           inputs=[q_start, w_free, no_held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
