@@ -36,7 +36,8 @@ for name in "${NAMES[@]}"; do
     --grid-blocks 256 --repeats 5 --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
 done
 for name in ${NCU_VARIANTS:-${NAMES[@]}}; do
-  lim 150 run "$name" ncu --clock-control none -k regex:solve_kernel -c 1 --launch-skip 700 --section Occupancy \
+  k=solve; skip=700; [[ $name == sh* ]] && k=substeps && skip=16  # variants sh*: the fused shared-memory kernel
+  lim 150 run "$name" ncu --clock-control none -k regex:$k -c 1 --launch-skip $skip --section Occupancy \
     --section LaunchStats --section ComputeWorkloadAnalysis --section InstructionStats --section SchedulerStats \
     python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1024 --grid-blocks 256 --min-time 0.2 \
     --repeats 1 --out /tmp/ncu.json > "$OUT/ncu_$name.txt" 2>&1

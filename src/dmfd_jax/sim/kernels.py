@@ -1252,7 +1252,9 @@ def substeps_shared_kernel(n: int, block_dim: int):
     registers within what a block of that many threads may have (up to 1024 threads x 64 registers)
     instead of failing the launch."""
 
-    @wp.kernel(module="unique", module_options=kernel_module_options(), launch_bounds=block_dim)
+    sh_min = 3 if "sh3" in EXP else (2 if "sh2" in EXP else 0)  # EXPERIMENT
+    @wp.kernel(module="unique", module_options=kernel_module_options(),
+               launch_bounds=(block_dim, sh_min) if sh_min else block_dim)
     def substeps_shared(
         inv_mass: wp.array2d(dtype=float),
         held: wp.array2d(dtype=wp.int32),

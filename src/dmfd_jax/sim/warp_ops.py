@@ -212,6 +212,9 @@ def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], 
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
              graph_mode: str | None = None) -> SimState:
     """``cfg.steps_per_action`` simulator steps with one sanitised action [E, P, 4]."""
+    if "sh" in K.EXP and cfg.solver == "pbd" and cfg.self_collision:  # EXPERIMENT: force the shared kernel
+        import dataclasses
+        cfg = dataclasses.replace(cfg, substep_block=256, substep_shared=True)
     e, n, _ = state.particle_q.shape
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
