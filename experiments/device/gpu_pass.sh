@@ -24,7 +24,7 @@ run() {
     (export PYTHONPATH=/tmp/site:$PWD/src DMFD_COMMIT=${COMMIT:-unknown}; for kv in ${sets//,/ }; do export "$kv"; done; timeout "${TL:-150}" "$@")
   fi
 }
-declare -A SETS; NAMES=(old)
+declare -A SETS; NAMES=(); [[ -n ${NO_OLD:-} ]] || NAMES=(old)  # NO_OLD=1: old ran earlier on this machine
 for v in ${VARIANTS:-new}; do NAMES+=("${v%%:*}"); [[ $v == *:* ]] && SETS[${v%%:*}]=${v#*:}; done
 T=$PWD/experiments/device/trajectories.py
 for name in "${NAMES[@]}"; do
@@ -33,7 +33,7 @@ for name in "${NAMES[@]}"; do
 done
 for name in "${NAMES[@]}"; do
   lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
-    --grid-blocks 256 --repeats 5 --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
+    --grid-blocks 256 --repeats ${REPEATS:-3} --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
 done
 for name in ${NCU_VARIANTS:-${NAMES[@]}}; do
   k=solve; skip=700; [[ $name == sh* ]] && k=substeps && skip=16  # variants sh*: the fused shared-memory kernel
