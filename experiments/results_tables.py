@@ -181,6 +181,28 @@ def sim_kernels() -> str:
     return "\n".join(rows)
 
 
+def sim_pass() -> str:
+    """bench_pass_*.json (experiments/device/gpu_pass.sh + collect_pass.py): the cloth step's solver kernels
+    before and after a change, side by side on one machine: env-steps/s at B = 1 and 1,024, whether the GPU
+    trajectories are bitwise the old commit's, and Nsight Compute's figures of one solve pass at B = 1,024."""
+    rows = ["| device | variant | settings | B = 1 | B = 1,024 | bitwise | registers | occupancy | issue slots busy "
+            "| instructions per particle and pass | commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for path in sorted(RESULTS.glob("bench_pass_*.json")):
+        recs = json.loads(path.read_text())
+        for name in dict.fromkeys(r["variant"] for r in recs):
+            by_b = {r["batch"]: r for r in recs if r["variant"] == name}
+            r = by_b.get(1024) or next(iter(by_b.values()))
+            n = r.get("ncu", {})
+            bit = {None: "(reference)" if name == "old" else "—", True: f"= {r['bitwise_vs_commit']}",
+                   False: f"≠ {r['bitwise_vs_commit']}"}[r.get("bitwise_equal")]
+            rate = " | ".join(f"{by_b[b]['env_steps_per_s']:,.0f}" if b in by_b else "—" for b in (1, 1024))
+            ncu = (f"{n['registers']} | {n['achieved_occupancy_pct']:.0f}% | {n['issue_slots_busy_pct']:.0f}% "
+                   f"| {n['instructions_per_thread']:,.0f}" if n else "— | — | — | —")
+            rows.append(f"| {r['device']} | {name} | {r.get('settings') or '—'} | {rate} | {bit} | {ncu} "
+                        f"| {r['commit']} |")
+    return "\n".join(rows)
+
+
 def graph_modes() -> str:
     modes = ("none", "jax", "warp", "warp_staged")
     rows = ["| device | scene | B | " + " | ".join(f"`{m}`" for m in modes) + " | commit |",
@@ -224,7 +246,8 @@ def bench_gym() -> str:
 
 
 TABLES = {"learning": learning, "learning_gpu": learning_gpu, "bench_train": bench_train, "experts": experts,
-          "bench_sim": bench_sim, "sim_profile": sim_profile, "sim_kernels": sim_kernels, "graph_modes": graph_modes,
+          "bench_sim": bench_sim, "sim_profile": sim_profile, "sim_pass": sim_pass, "sim_kernels": sim_kernels,
+          "graph_modes": graph_modes,
           "bench_render": bench_render, "bench_gym": bench_gym}
 MARK = re.compile(r"(<!-- table:(\w+) -->\n)(.*?)(<!-- /table -->)", re.S)
 

@@ -29,7 +29,8 @@ for v in ${VARIANTS:-new}; do NAMES+=("${v%%:*}"); [[ $v == *:* ]] && SETS[${v%%
 T=$PWD/experiments/device/trajectories.py
 for name in "${NAMES[@]}"; do
   lim 150 run "$name" python3 "$T" "/tmp/traj_$name.npz" 2>&1 | tail -n 1 | cut -c1-200
-  [[ $name != old ]] && python3 "$T" --compare /tmp/traj_old.npz "/tmp/traj_$name.npz" | tail -n 4
+  [[ $name != old ]] && python3 "$T" --compare /tmp/traj_old.npz "/tmp/traj_$name.npz" > "$OUT/bitwise_$name.txt"
+  [[ $name != old ]] && tail -n 1 "$OUT/bitwise_$name.txt"
 done
 for name in "${NAMES[@]}"; do
   lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
@@ -45,4 +46,4 @@ for name in ${NCU_VARIANTS:-${NAMES[@]}}; do
     | awk '{print $NF}' | paste -sd' ') (registers, issue busy %, instructions, achieved occupancy %)"
 done
 # one file back for all the records (the device returns at most 8)
-(cd "$OUT" && tar czf pass.tgz pass_*.json ncu_*.txt && rm -f pass_*.json ncu_*.txt)
+(cd "$OUT" && tar czf pass.tgz pass_*.json ncu_*.txt bitwise_*.txt && rm -f pass_*.json ncu_*.txt bitwise_*.txt)
