@@ -52,6 +52,27 @@ def test_cloth_parity_contacts_grasp_self_collision():
     assert np.max(np.abs(np.asarray(f_off.particle_q) - np.asarray(fj.particle_q))) > 1e-3
 
 
+def test_free_inverse_masses_match_the_twin():
+    # the Warp solver zeroes the held particles' inverse masses once per simulator step and hands the
+    # result to every per-particle kernel (with no held list); the twin's effective_inv_mass is the oracle
+    import warp as wp
+
+    from dmfd_jax import warp_bridge
+    from dmfd_jax.sim import kernels as K
+
+    warp_bridge.init()
+    rng = np.random.default_rng(3)
+    e, n = 4, 50
+    inv_mass = rng.choice([0.0, 0.5, 1.0], (e, n)).astype(np.float32)  # pinned particles stay 0
+    held = np.asarray([[-1, -1], [0, 49], [7, -1], [7, 7]], np.int32)  # none, both ends, one, both on one
+    w = wp.zeros((e, n), dtype=float, device="cpu")
+    wp.launch(K.free_inv_mass_kernel, dim=(e, n), inputs=[wp.array(inv_mass, device="cpu"),
+              wp.array(held, device="cpu")], outputs=[w], device="cpu")
+    expect = np.asarray(jax_ops.effective_inv_mass(jnp.asarray(inv_mass), jnp.asarray(held)))
+    np.testing.assert_array_equal(w.numpy(), expect)
+    assert (w.numpy()[1, [0, 49]] == 0).all() and w.numpy()[0].tolist() == inv_mass[0].tolist()
+
+
 def test_self_collision_candidates_match():
     model, state = scenes.folded_cloth(num_envs=2)
     cfg = scenes.TEST_CLOTH
