@@ -27,7 +27,7 @@ run() {
 declare -A SETS; NAMES=(); [[ -n ${NO_OLD:-} ]] || NAMES=(old)  # NO_OLD=1: old ran earlier on this machine
 for v in ${VARIANTS:-new}; do NAMES+=("${v%%:*}"); [[ $v == *:* ]] && SETS[${v%%:*}]=${v#*:}; done
 T=$PWD/experiments/device/trajectories.py
-for name in "${NAMES[@]}"; do
+for name in ${TRAJ_VARIANTS:-${NAMES[@]}}; do  # TRAJ_VARIANTS (old first): the variants whose trajectories to compare
   lim 150 run "$name" python3 "$T" "/tmp/traj_$name.npz" 2>&1 | tail -n 1 | cut -c1-200
   [[ $name != old ]] && python3 "$T" --compare /tmp/traj_old.npz "/tmp/traj_$name.npz" > "$OUT/bitwise_$name.txt"
   [[ $name != old ]] && tail -n 1 "$OUT/bitwise_$name.txt"
