@@ -92,20 +92,21 @@ def time_steps(model, state, action, cfg, backend, min_time: float, repeats: int
 def profile_steps(model, state, action, cfg, backend, steps: int, trace_dir: str) -> dict:
     """``steps`` more (warm) steps under jax.profiler.trace, summarised by trace_summary.py: the device's busy
     fraction and the kernels that took its time, per env step (the trace itself is deleted)."""
-    import shutil
     import sys
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from trace_summary import load_events, summarize
+    from trace_summary import traced
 
     st = sim.step_jit(model, state, action, cfg, backend)
     jax.block_until_ready(st)
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+
+    def run():
+        s = st
         for _ in range(steps):
-            st = sim.step_jit(model, st, action, cfg, backend)
-        jax.block_until_ready(st)
-    devices = summarize(load_events(trace_dir), top=24)
-    shutil.rmtree(trace_dir, ignore_errors=True)
+            s = sim.step_jit(model, s, action, cfg, backend)
+        return jax.block_until_ready(s)
+
+    _, _, devices = traced(run, trace_dir, top=24)
     for d in devices.values():  # per env step of the whole batch: what one call of the step costs
         d["busy_ms_per_step"] = 1e3 * d["busy_s"] / steps
         d["events_per_step"] = d["events"] / steps

@@ -108,20 +108,13 @@ def update_cost(cfg: TrainConfig, env, demos, repeats: int = 20) -> dict:
 def profile_chunk(chunk_v, runner, params, trace_dir: str) -> dict:
     """One more (warm) chunk under jax.profiler.trace, summarised per device by trace_summary.py; the trace
     itself is deleted (it runs to tens of megabytes)."""
-    import shutil
     import sys
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its sibling script, however this one was loaded
-    from trace_summary import load_events, summarize
+    from trace_summary import traced
 
-    t = time.perf_counter()
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        runner, m = chunk_v(runner, params)
-        jax.block_until_ready(m)
-    wall = time.perf_counter() - t
-    summary = {"chunk_wall_s (traced)": wall, "devices": summarize(load_events(trace_dir))}
-    shutil.rmtree(trace_dir, ignore_errors=True)
-    return summary
+    _, wall, devices = traced(lambda: jax.block_until_ready(chunk_v(runner, params)[1]), trace_dir)
+    return {"chunk_wall_s (traced)": wall, "devices": devices}
 
 
 def count_key(args: dict) -> tuple:

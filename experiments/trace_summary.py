@@ -68,6 +68,24 @@ def summarize(events: list[dict], top: int = 12, device_match: str = "/device:")
     return out
 
 
+def traced(fn, trace_dir: str, top: int = 12):
+    """``fn()`` under ``jax.profiler.trace(trace_dir)``, then its summary (:func:`summarize`) and the trace
+    folder deleted (a trace runs to tens of megabytes). ``fn`` must block until its device work is done.
+    Returns ``(fn's result, wall seconds of the traced call, per-device summary)``."""
+    import shutil
+    import time
+
+    import jax
+
+    t = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        out = fn()
+    wall = time.perf_counter() - t
+    devices = summarize(load_events(trace_dir), top=top)
+    shutil.rmtree(trace_dir, ignore_errors=True)
+    return out, wall, devices
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
