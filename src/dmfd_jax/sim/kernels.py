@@ -26,6 +26,7 @@ wp.set_module_options(kernel_module_options())
 _SB = int(os.environ.get("DMFD_WARP_SOLVE_BLOCKS", "4"))
 SOLVE_BOUNDS = (256, _SB) if _SB else None
 EXP = os.environ.get("DMFD_EXP", "")
+QC = wp.constant(1 if "qc" in EXP else 0)
 GRID_CAND_BOUNDS = (256, 4) if "gc4" in EXP else ((256, 3) if "gc3" in EXP else None)
 
 EPS = wp.constant(1e-9)
@@ -615,6 +616,9 @@ def solve_particle(
     c = i - r * nx
     acc = wp.vec3(0.0, 0.0, 0.0)
     cnt = 0.0
+    ratio_same = float(0.0)
+    if QC:
+        ratio_same = wi / (wi + wi)  # EXPERIMENT: wi / wsum of a neighbour of the same inverse mass
     for k in range(12):
         o = stencil_offset(k)
         dr = o[0]
@@ -629,7 +633,10 @@ def solve_particle(
             length = wp.length(d)
             wsum = wi + wj
             if wsum > 0.0 and length > EPS:
-                s = -stiff * (wi / wsum) * ((length - rest[e, k]) / length)
+                ratio = ratio_same
+                if QC == 0 or wj != wi:
+                    ratio = wi / wsum
+                s = -stiff * ratio * ((length - rest[e, k]) / length)
                 acc = acc + d * s
                 cnt = cnt + 1.0
     if use_self != 0:
