@@ -6,7 +6,10 @@
 # 1. trajectories.py on the GPU for each tree / variant, compared bit for bit with the old tree's;
 # 2. bench_sim.py (cloth, Warp, block grid) at B = 1 and 1,024 for each;
 # 3. Nsight Compute on two solve passes at B = 1,024 of each variant (registers, occupancy, issue rate).
-# A variant is NAME[:VAR=VALUE,...]: environment settings for that run of the current tree.
+# A variant is NAME[:VAR=VALUE,...]: environment settings for that run of the current tree. TRAJ_VARIANTS and
+# NCU_VARIANTS (names, old first) limit steps 1 and 3; NO_OLD=1 skips the old tree (its trajectories from an
+# earlier call on the same machine); REPEATS sets bench_sim's. Everything comes back in $OUT/pass.tgz
+# (experiments/device/collect_pass.py turns it into experiments/results/bench_pass_<device>.json).
 set -uo pipefail
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
