@@ -36,7 +36,7 @@ for name in ${TRAJ_VARIANTS:-${NAMES[@]}}; do  # TRAJ_VARIANTS (old first): the 
   [[ $name != old ]] && tail -n 1 "$OUT/bitwise_$name.txt"
 done
 for name in "${NAMES[@]}"; do
-  lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1 1024 \
+  lim 150 run "$name" python3 experiments/bench_sim.py --tasks cloth --backends warp --batches ${BATCHES:-1 1024} \
     --grid-blocks 256 --repeats ${REPEATS:-3} --out "$OUT/pass_$name.json" 2>&1 | grep -E '^cloth' | sed "s/^/$name /"
 done
 for name in ${NCU_VARIANTS:-${NAMES[@]}}; do

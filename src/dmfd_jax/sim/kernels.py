@@ -12,7 +12,6 @@ not depend on thread scheduling.
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any
 
 import warp as wp
@@ -21,13 +20,11 @@ from ..warp_bridge import kernel_module_options
 
 # no adjoints (nothing differentiates through these kernels); fast math only when asked for
 wp.set_module_options(kernel_module_options())
-# EXPERIMENT, to be replaced by the measured choice: DMFD_WARP_SOLVE_BLOCKS=k asks CUDA to fit k 256-thread
-# blocks of the solve pass on one SM (a register cap: the same instructions, so the same result)
-_SB = int(os.environ.get("DMFD_WARP_SOLVE_BLOCKS", "4"))
-SOLVE_BOUNDS = (256, _SB) if _SB else None
-EXP = os.environ.get("DMFD_EXP", "")
-QC = wp.constant(1 if "qc" in EXP else 0)
-GRID_CAND_BOUNDS = (256, 4) if "gc4" in EXP else ((256, 3) if "gc3" in EXP else None)
+# The solve pass's CUDA launch bounds: 256-thread blocks, at least 4 resident per SM. That caps its registers
+# at 64 a thread (it took 96, which let only 2 blocks of 256 threads share an SM) and doubles the warps that
+# hide its latency. The same instructions either way, so the same result bit for bit
+# (experiments/results/bench_pass_<device>.json, experiments/device/gpu_pass.sh).
+SOLVE_LAUNCH_BOUNDS = (256, 4)
 
 EPS = wp.constant(1e-9)
 CONTACT_TOL = wp.constant(1e-4)
@@ -373,7 +370,7 @@ def grid_scatter_kernel(
     order[e, start[e, pcell[e, i]] + slot[e, i]] = i
 
 
-@wp.kernel(launch_bounds=GRID_CAND_BOUNDS)
+@wp.kernel
 def grid_candidates_kernel(
     q: wp.array2d(dtype=wp.vec3),
     self_radius: wp.array(dtype=float),
@@ -616,9 +613,6 @@ def solve_particle(
     c = i - r * nx
     acc = wp.vec3(0.0, 0.0, 0.0)
     cnt = 0.0
-    ratio_same = float(0.0)
-    if QC:
-        ratio_same = wi / (wi + wi)  # EXPERIMENT: wi / wsum of a neighbour of the same inverse mass
     for k in range(12):
         o = stencil_offset(k)
         dr = o[0]
@@ -633,10 +627,7 @@ def solve_particle(
             length = wp.length(d)
             wsum = wi + wj
             if wsum > 0.0 and length > EPS:
-                ratio = ratio_same
-                if QC == 0 or wj != wi:
-                    ratio = wi / wsum
-                s = -stiff * ratio * ((length - rest[e, k]) / length)
+                s = -stiff * (wi / wsum) * ((length - rest[e, k]) / length)
                 acc = acc + d * s
                 cnt = cnt + 1.0
     if use_self != 0:
@@ -649,7 +640,7 @@ def solve_particle(
     return p
 
 
-@wp.kernel(launch_bounds=SOLVE_BOUNDS)
+@wp.kernel(launch_bounds=SOLVE_LAUNCH_BOUNDS)
 def solve_kernel(
     x: wp.array2d(dtype=wp.vec3),
     x0: wp.array2d(dtype=wp.vec3),
@@ -674,38 +665,6 @@ def solve_kernel(
     """One Jacobi pass: stencil distance constraints and self-collision, averaged (FleX local
     relaxation), then contact projection."""
     e, i = wp.tid()
-    x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
-                                 nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
-                                 e, e, i)
-
-
-@wp.kernel(launch_bounds=SOLVE_BOUNDS)
-def solve_flat_kernel(
-    x: wp.array2d(dtype=wp.vec3),
-    x0: wp.array2d(dtype=wp.vec3),
-    inv_mass: wp.array2d(dtype=float),
-    held: wp.array2d(dtype=wp.int32),
-    rest: wp.array2d(dtype=float),
-    stiffness: wp.array2d(dtype=float),
-    cand: wp.array3d(dtype=wp.int32),
-    self_radius: wp.array(dtype=float),
-    use_self: int,
-    self_friction: float,
-    nx: int,
-    ny: int,
-    relaxation: float,
-    contact_radius: wp.array(dtype=float),
-    box_center: wp.array2d(dtype=wp.vec3),
-    box_half: wp.array2d(dtype=wp.vec3),
-    picker_q: wp.array2d(dtype=wp.vec3),
-    picker_radius: wp.array(dtype=float),
-    x_out: wp.array2d(dtype=wp.vec3),
-):
-    """EXPERIMENT: solve_kernel on a 1-D launch of E x N threads (32-bit index split)."""
-    t = wp.tid()
-    n = nx * ny
-    e = t // n
-    i = t - e * n
     x_out[e, i] = solve_particle(x, x0, inv_mass, held, rest, stiffness, cand, self_radius, use_self, self_friction,
                                  nx, ny, relaxation, contact_radius, box_center, box_half, picker_q, picker_radius,
                                  e, e, i)
@@ -1259,9 +1218,7 @@ def substeps_shared_kernel(n: int, block_dim: int):
     registers within what a block of that many threads may have (up to 1024 threads x 64 registers)
     instead of failing the launch."""
 
-    sh_min = 3 if "sh3" in EXP else (2 if "sh2" in EXP else 0)  # EXPERIMENT
-    @wp.kernel(module="unique", module_options=kernel_module_options(),
-               launch_bounds=(block_dim, sh_min) if sh_min else block_dim)
+    @wp.kernel(module="unique", module_options=kernel_module_options(), launch_bounds=block_dim)
     def substeps_shared(
         inv_mass: wp.array2d(dtype=float),
         held: wp.array2d(dtype=wp.int32),

@@ -118,7 +118,7 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
             for _ in range(0 if fused else cfg.substeps):
                 # PREDICT
                 wp.launch(K.predict_kernel, dim=dims,
-                          inputs=[w_free, no_held, qd, gdt, damp, dt], outputs=[x0, q], block_dim=64 if "t64" in K.EXP else 256)
+                          inputs=[w_free, no_held, qd, gdt, damp, dt], outputs=[x0, q])
                 # SOLVE (Jacobi ping-pong between q and xa)
                 src, dst = q, xa
                 if xpbd:
@@ -141,18 +141,17 @@ def _step_callable(cfg: SimConfig, nx: int, ny: int, graph_mode: str):
                                           picker_radius, valence],
                                   outputs=[lam, dst])
                     else:
-                        wp.launch(K.solve_flat_kernel if "1d" in K.EXP else K.solve_kernel,
-                                  dim=num_envs * n if "1d" in K.EXP else dims,
+                        wp.launch(K.solve_kernel, dim=dims,
                                   inputs=[src, x0, w_free, no_held, rest, stiffness, cand, self_radius,
                                           use_self, cfg.self_friction, nx, ny, cfg.relaxation, contact_radius,
                                           box_center, box_half, picker_q, picker_radius],
-                                  outputs=[dst], block_dim=64 if "t64" in K.EXP else 256)
+                                  outputs=[dst])
                     src, dst = dst, src
                 # FINALIZE (reads src, writes q and qd element-wise: in place is safe)
                 wp.launch(K.finalize_kernel, dim=dims,
                           inputs=[x0, src, w_free, no_held, contact_radius, box_center, box_half,
                                   gdt, damp, dt, cfg.friction, cfg.substep_sleep_speed, cfg.max_speed],
-                          outputs=[q, qd], block_dim=64 if "t64" in K.EXP else 256)
+                          outputs=[q, qd])
             if cfg.step_sleep_speed > 0.0:
                 wp.launch(K.step_sleep_kernel, dim=dims,
                           inputs=[q_start, w_free, no_held, cfg.dt, cfg.step_sleep_speed], outputs=[q, qd])
@@ -212,9 +211,6 @@ def gs_colours(cfg: SimConfig, nx: int, ny: int) -> list[tuple[tuple[int, int], 
 def env_step(model: Model, state: SimState, action: jnp.ndarray, cfg: SimConfig,
              graph_mode: str | None = None) -> SimState:
     """``cfg.steps_per_action`` simulator steps with one sanitised action [E, P, 4]."""
-    if "sh" in K.EXP and cfg.solver == "pbd" and cfg.self_collision:  # EXPERIMENT: force the shared kernel
-        import dataclasses
-        cfg = dataclasses.replace(cfg, substep_block=256, substep_shared=True)
     e, n, _ = state.particle_q.shape
     p = state.picker_q.shape[1]
     k = cfg.self_neighbours if cfg.self_collision else 1
