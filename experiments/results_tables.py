@@ -183,10 +183,13 @@ def sim_kernels() -> str:
 
 def sim_pass() -> str:
     """bench_pass_*.json (experiments/device/gpu_pass.sh + collect_pass.py): the cloth step's solver kernels
-    before and after a change, side by side on one machine: env-steps/s at B = 1 and 1,024, whether the GPU
-    trajectories are bitwise the old commit's, and Nsight Compute's figures of one solve pass at B = 1,024."""
-    rows = ["| device | variant | settings | B = 1 | B = 1,024 | bitwise | registers | occupancy | issue slots busy "
-            "| instructions per particle and pass | commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    before and after a change, side by side on one machine: env-steps/s per batch, whether the GPU
+    trajectories are bitwise the old commit's, and Nsight Compute's figures of one solve pass at B = 1,024 (of
+    one fused-kernel launch for the fused variants, whose instructions per pass it does not give)."""
+    batches = (1, 64, 1024, 4096)
+    rows = ["| device | variant | settings | " + " | ".join(f"B = {b:,}" for b in batches) + " | bitwise | registers "
+            "| occupancy | issue slots busy | instructions per particle and pass | commit |",
+            "|---|---|---|" + "---|" * len(batches) + "---|---|---|---|---|---|"]
     for path in sorted(RESULTS.glob("bench_pass_*.json")):
         recs = json.loads(path.read_text())
         for name in dict.fromkeys(r["variant"] for r in recs):
@@ -195,9 +198,10 @@ def sim_pass() -> str:
             n = r.get("ncu", {})
             bit = {None: "(reference)" if name == "old" else "—", True: f"= {r['bitwise_vs_commit']}",
                    False: f"≠ {r['bitwise_vs_commit']}"}[r.get("bitwise_equal")]
-            rate = " | ".join(f"{by_b[b]['env_steps_per_s']:,.0f}" if b in by_b else "—" for b in (1, 1024))
+            rate = " | ".join(f"{by_b[b]['env_steps_per_s']:,.0f}" if b in by_b else "—" for b in batches)
+            per_pass = f"{n['instructions_per_thread']:,.0f}" if "instructions_per_thread" in n else "—"
             ncu = (f"{n['registers']} | {n['achieved_occupancy_pct']:.0f}% | {n['issue_slots_busy_pct']:.0f}% "
-                   f"| {n['instructions_per_thread']:,.0f}" if n else "— | — | — | —")
+                   f"| {per_pass}" if n else "— | — | — | —")
             rows.append(f"| {r['device']} | {name} | {r.get('settings') or '—'} | {rate} | {bit} | {ncu} "
                         f"| {r['commit']} |")
     return "\n".join(rows)

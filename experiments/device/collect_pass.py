@@ -21,7 +21,9 @@ NCU = {"registers": r"Registers Per Thread\s+register/thread\s+([\d,.]+)",
        "theoretical_occupancy_pct": r"Theoretical Occupancy\s+%\s+([\d,.]+)",
        "issue_slots_busy_pct": r"Issue Slots Busy\s+%\s+([\d,.]+)",
        "executed_instructions": r"Executed Instructions\s+inst\s+([\d,.]+)",
-       "threads": r"\bThreads\s+thread\s+([\d,.]+)"}
+       "threads": r"\bThreads\s+thread\s+([\d,.]+)",
+       "sms": r"# SMs\s+SM\s+(\d+)",
+       "sm_frequency_ghz": r"SM Frequency\s+Ghz\s+([\d.]+)"}
 
 
 def ncu_figures(text: str) -> dict:
@@ -34,7 +36,10 @@ def ncu_figures(text: str) -> dict:
     m = re.search(r"^\s+(\w+?)_[0-9a-f]{8}_cuda_kernel_forward", text, re.M)
     if m:
         out["kernel"] = m.group(1)
-    if "executed_instructions" in out and "threads" in out:  # per thread: 32 threads issue one warp instruction
+    # per thread (32 threads issue one warp instruction): for the solve pass, per particle and pass; the fused
+    # kernels' threads run many particles and passes each, so theirs is not comparable and is left out
+    per_pass = out.get("kernel") in ("solve_kernel", "solve_flat_kernel")  # the 1-D launch variant's kernel too
+    if "executed_instructions" in out and "threads" in out and per_pass:
         out["instructions_per_thread"] = round(32 * out["executed_instructions"] / out["threads"], 1)
     return out
 
@@ -45,6 +50,9 @@ def main(argv=None) -> None:
     ap.add_argument("old_commit")
     ap.add_argument("variants")
     ap.add_argument("--append", action="store_true", help="add to the results file instead of replacing it")
+    ap.add_argument("--ncu-from", nargs=2, action="append", default=[], metavar=("VARIANT", "FILE"),
+                    help="Nsight Compute's output for VARIANT from another run of the same commit (gpu_ncu.sh), "
+                         "where gpu_pass.sh did not profile it; the record names the file")
     args = ap.parse_args(argv)
     gpu = (args.dir / "gpu.txt").read_text().split(",")[0].strip()
     records = []
@@ -53,7 +61,8 @@ def main(argv=None) -> None:
         bench = args.dir / f"pass_{name}.json"
         if not bench.exists():
             continue
-        ncu = args.dir / f"ncu_{name}.txt"
+        other = dict(args.ncu_from).get(name)
+        ncu = Path(other) if other else args.dir / f"ncu_{name}.txt"
         bit = args.dir / f"bitwise_{name}.txt"
         same = None if name == "old" else "bitwise equal" in bit.read_text() if bit.exists() else None
         for r in json.loads(bench.read_text()):
@@ -61,6 +70,8 @@ def main(argv=None) -> None:
                      bitwise_equal=same, command=(f"{sets.replace(',', ' ')} " if sets else "") + r["command"])
             if ncu.exists() and r["batch"] == 1024:
                 r["ncu"] = ncu_figures(ncu.read_text())
+                if other:
+                    r["ncu"]["from"] = Path(other).name + " (an earlier run of the same commit on the same card)"
             records.append(r)
     out = RESULTS / f"bench_pass_{gpu.replace(' ', '_')}.json"
     if args.append and out.exists():
