@@ -21,9 +21,9 @@ from ..warp_bridge import kernel_module_options
 # no adjoints (nothing differentiates through these kernels); fast math only when asked for
 wp.set_module_options(kernel_module_options())
 # The solve pass's CUDA launch bounds: 256-thread blocks, at least 4 resident per SM. That caps its registers
-# at 64 a thread (it took 96, which let only 2 blocks of 256 threads share an SM) and doubles the warps that
-# hide its latency. The same instructions either way, so the same result bit for bit
-# (experiments/results/bench_pass_<device>.json, experiments/device/gpu_pass.sh).
+# at 64 a thread (65,536 per SM over 4 x 256 threads); uncapped, the compiler gives it more, so fewer blocks
+# share an SM and fewer warps hide its memory latency. The same instructions either way, so the same result
+# bit for bit (experiments/results/bench_pass_<device>.json, experiments/device/gpu_pass.sh).
 SOLVE_LAUNCH_BOUNDS = (256, 4)
 
 EPS = wp.constant(1e-9)
@@ -158,7 +158,8 @@ def free_inv_mass_kernel(
     """w <- eff_w: the inverse masses with the held particles' set to 0, once per simulator step
     (``held`` changes only in picker_kernel). The per-particle kernels after it get ``w`` as their
     inverse masses and an empty ``held`` (no columns), so each of their eff_w calls is one load
-    instead of a loop over the pickers: the same values, so the same result bit for bit."""
+    instead of a loop over the pickers: the same values, so the same result bit for bit. Twin:
+    jax_ops.effective_inv_mass (also once per simulator step there)."""
     e, i = wp.tid()
     w[e, i] = eff_w(inv_mass, held, e, i)
 

@@ -3,8 +3,9 @@
 All launches of an env step (8 simulator steps x substeps x iterations, ~100-1000 kernels)
 run inside one ``jax_callable``: on a GPU Warp captures them once as a CUDA graph and replays
 it, so the step costs one custom call. Scratch buffers (substep start positions, the Jacobi
-ping-pong partner, the self-collision list) are declared as extra outputs so JAX owns all
-memory and nothing is allocated during capture.
+ping-pong partner, the self-collision list, the free particles' inverse masses) are declared as
+extra outputs so JAX owns all memory and nothing is allocated during capture (the empty held list
+handed to the kernels after the pickers has no columns, so it allocates nothing either).
 """
 
 from __future__ import annotations
