@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import load_script
 
@@ -303,3 +304,52 @@ def test_trace_summary_counts_overlaps_once_and_reads_only_device_processes(tmp_
     assert gpu["top"][0] == {"name": "fusion_1", "s": pytest.approx(0.7), "count": 2}
     with pytest.raises(FileNotFoundError, match="create_perfetto_trace"):
         ts.load_events(str(tmp_path / "plugins" / "missing"))
+
+
+NCU_TEXT = """  solve_kernel_1fcc0366_cuda_kernel_forward (6400, 1, 1)x(256, 1, 1), Context 1, Stream 14, Device 0
+    Issue Slots Busy               %        64.13
+    Executed Instructions                           inst  112,785,408
+    Registers Per Thread             register/thread              64
+    # SMs                                         SM             132
+    Threads                                   thread       1,638,400
+    Theoretical Occupancy                     %           50
+    Achieved Occupancy                        %        45.43
+"""
+
+
+def test_collect_pass_reads_benchmarks_comparisons_and_nsight(tmp_path):
+    cp = load_script("device/collect_pass")
+    fig = cp.ncu_figures(NCU_TEXT)
+    assert fig["kernel"] == "solve_kernel" and fig["registers"] == 64 and fig["sms"] == 132
+    assert fig["instructions_per_thread"] == round(32 * 112785408 / 1638400, 1)  # warp instructions x 32 / threads
+    # a fused kernel's thread runs many particles and passes: no per-pass figure for it
+    assert "instructions_per_thread" not in cp.ncu_figures(NCU_TEXT.replace("solve_kernel", "substeps_shared"))
+    (tmp_path / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 580.178.04\n")
+    for name, rate in (("old", 100.0), ("new", 150.0), ("fast", 160.0)):
+        recs = [{"device": "NVIDIA_H100_80GB_HBM3", "batch": b, "env_steps_per_s": rate * b, "commit": "abc",
+                 "command": "python experiments/bench_sim.py"} for b in (1, 1024)]
+        (tmp_path / f"pass_{name}.json").write_text(json.dumps(recs))
+    (tmp_path / "ncu_new.txt").write_text(NCU_TEXT)
+    (tmp_path / "bitwise_new.txt").write_text("traj_old.npz vs traj_new.npz: bitwise equal (24 arrays)\n")
+    (tmp_path / "bitwise_fast.txt").write_text("traj_old.npz vs traj_fast.npz: DIFFERENT (24 arrays)\n")
+    out = tmp_path / "bench_pass.json"
+    cp.main([str(tmp_path), "e7dec06", "old new fast:DMFD_WARP_FAST_MATH=1", "--out", str(out)])
+    recs = json.loads(out.read_text())
+    by = {(r["variant"], r["batch"]): r for r in recs}
+    assert len(recs) == 6 and by[("old", 1)]["bitwise_equal"] is None
+    assert by[("new", 1024)]["bitwise_equal"] is True and by[("new", 1024)]["ncu"]["registers"] == 64
+    assert "ncu" not in by[("new", 1)]  # Nsight profiled the B = 1,024 pass
+    assert by[("fast", 1)]["bitwise_equal"] is False
+    assert by[("fast", 1)]["command"] == "DMFD_WARP_FAST_MATH=1 python experiments/bench_sim.py"
+
+
+def test_trajectory_comparison_is_bitwise(tmp_path):
+    tr = load_script("device/trajectories")
+    a = {"x": np.arange(6, dtype=np.float32).reshape(2, 3), "held": np.asarray([0, -1], np.int32)}
+    np.savez(tmp_path / "a.npz", **a)
+    np.savez(tmp_path / "b.npz", **a)
+    assert tr.compare(tmp_path / "a.npz", tmp_path / "b.npz")
+    np.savez(tmp_path / "c.npz", x=np.nextafter(a["x"], np.float32(9)), held=a["held"])  # one ulp off
+    assert not tr.compare(tmp_path / "a.npz", tmp_path / "c.npz")
+    np.savez(tmp_path / "d.npz", x=a["x"])  # an array missing
+    assert not tr.compare(tmp_path / "a.npz", tmp_path / "d.npz")

@@ -50,6 +50,8 @@ def main(argv=None) -> None:
     ap.add_argument("old_commit")
     ap.add_argument("variants")
     ap.add_argument("--append", action="store_true", help="add to the results file instead of replacing it")
+    ap.add_argument("--out", type=Path, default=None, help="the results file (default: experiments/results/"
+                                                           "bench_pass_<device>.json)")
     ap.add_argument("--ncu-from", nargs=2, action="append", default=[], metavar=("VARIANT", "FILE"),
                     help="Nsight Compute's output for VARIANT from another run of the same commit (gpu_ncu.sh), "
                          "where gpu_pass.sh did not profile it; the record names the file")
@@ -73,7 +75,7 @@ def main(argv=None) -> None:
                 if other:
                     r["ncu"]["from"] = Path(other).name + " (an earlier run of the same commit on the same card)"
             records.append(r)
-    out = RESULTS / f"bench_pass_{gpu.replace(' ', '_')}.json"
+    out = args.out or RESULTS / f"bench_pass_{gpu.replace(' ', '_')}.json"
     if args.append and out.exists():
         records = json.loads(out.read_text()) + records
     out.write_text(json.dumps(records, indent=1) + "\n")

@@ -4,8 +4,8 @@
 # experiments | tar -x -C .devwarp/old; carry .devwarp/old):
 #   OLD_COMMIT=<sha> COMMIT=<sha> VARIANTS="new:DMFD_X=1 ..." bash experiments/device/gpu_pass.sh
 # 1. trajectories.py on the GPU for each tree / variant, compared bit for bit with the old tree's;
-# 2. bench_sim.py (cloth, Warp, block grid) at B = 1 and 1,024 for each;
-# 3. Nsight Compute on two solve passes at B = 1,024 of each variant (registers, occupancy, issue rate).
+# 2. bench_sim.py (cloth, Warp, block grid) at BATCHES (default 1 and 1,024) for each;
+# 3. Nsight Compute on one solve pass at B = 1,024 of each variant (registers, occupancy, issue rate).
 # A variant is NAME[:VAR=VALUE,...]: environment settings for that run of the current tree. TRAJ_VARIANTS and
 # NCU_VARIANTS (names, old first) limit steps 1 and 3; NO_OLD=1 skips the old tree (its trajectories from an
 # earlier call on the same machine); REPEATS sets bench_sim's. Everything comes back in $OUT/pass.tgz
@@ -46,7 +46,7 @@ for name in ${NCU_VARIANTS:-${NAMES[@]}}; do
     python3 experiments/bench_sim.py --tasks cloth --backends warp --batches 1024 --grid-blocks 256 --min-time 0.2 \
     --repeats 1 --out /tmp/ncu.json > "$OUT/ncu_$name.txt" 2>&1
   echo "$name: $(grep -E 'Registers Per|Achieved Occupancy|Issue Slots Busy|Executed Instructions  ' "$OUT/ncu_$name.txt" \
-    | awk '{print $NF}' | paste -sd' ') (registers, issue busy %, instructions, achieved occupancy %)"
+    | awk '{print $NF}' | paste -sd' ') (issue slots busy %, instructions, registers, achieved occupancy %)"
 done
 # one file back for all the records (the device returns at most 8)
 (cd "$OUT" && tar czf pass.tgz pass_*.json ncu_*.txt bitwise_*.txt && rm -f pass_*.json ncu_*.txt bitwise_*.txt)
