@@ -128,7 +128,8 @@ class SimConfig:
                       (kernels.substeps_shared_kernel), so the passes' neighbour reads do not go to
                       global memory; needs substep_block > 0 and 36 bytes per particle of shared memory
                       (the default 40 x 40 grid fits, the 120 x 120 one does not). Bitwise the per-pass
-                      launches' result in the CPU tests; its GPU speed and GPU parity are not measured yet
+                      launches' result on the CPU and on a GPU (the gpu tests); no faster than them at
+                      any batch measured (bench_shared_<device>.json), so off
     solver:           "pbd": the stencil's PBD stiffness in [0, 1] (the reference FleX solver, whose
                       material depends on the grid and the pass count); "xpbd": the material below,
                       in physical units, so the cloth is the same at every resolution. Under "xpbd"
