@@ -8,11 +8,7 @@
 #   COMMIT=<sha> bash experiments/device/gpu_learner.sh matmul   # AgentConfig.conv matmul (3 seeds, traced) beside
 #                                                              # XLA's conv at 3 seeds, in the same command
 set -uo pipefail
-export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
-export DMFD_COMMIT=${COMMIT:-unknown}
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:12}]" | cut -c1-200; }
+source "$(dirname "$0")/common.sh"
 B=(python3 experiments/bench_train.py --out-dir "$OUT" --tag learner --obs-mode image --encoder code
    --chunk-env-steps 500 --chunks 2)
 if [[ ${1:-xla} == xla ]]; then

@@ -6,11 +6,7 @@
 # 3. Nsight Compute on two solve passes at B = 1,024 and at B = 1 (occupancy, warp stalls, issue rate,
 #    instructions executed), after the first env steps so the kernels are warm.
 set -uo pipefail
-export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
-export DMFD_COMMIT=${COMMIT:-unknown}
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:12}]" | cut -c1-200; }
+source "$(dirname "$0")/common.sh"
 JAX_PLATFORMS=cuda,cpu lim 200 python3 -m pytest -q -o addopts= -p no:cacheprovider -m gpu tests/test_sim_parity.py \
   -k fast_math 2>&1 | tail -n 3
 BENCH=(experiments/bench_sim.py --tasks cloth --backends warp --grid-blocks 256 --min-time 0.2 --repeats 1)

@@ -11,11 +11,9 @@
 # earlier call on the same machine); REPEATS sets bench_sim's. Everything comes back in $OUT/pass.tgz
 # (experiments/device/collect_pass.py turns it into experiments/results/bench_pass_<device>.json).
 set -uo pipefail
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+source "$(dirname "$0")/common.sh"  # run() below sets PYTHONPATH and DMFD_COMMIT per tree
 OLD=${OLD:-.devwarp/old}
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-# lim SECONDS run NAME CMD...: the command under a time limit (timeout cannot run a shell function: run applies it)
+# lim SECONDS run NAME CMD...: common.sh's lim for a shell function (timeout cannot start one: run applies it)
 lim() { local t=$1; shift; TL=$t "$@"; echo "[rc=$? ${*:1:8}]" | cut -c1-160; }
 # run NAME CMD...: in the old tree for NAME=old, else in this one under the variant's settings
 run() {

@@ -9,11 +9,7 @@
 # 2. the image learner of the 60,000-step runs (code encoder, 3 seeds, 50 envs per seed, probe env) in float32
 #    and in bfloat16 (AgentConfig.compute_dtype), XLA's conv and the matmul conv.
 set -uo pipefail
-export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=cuda
-export DMFD_COMMIT=${COMMIT:-unknown}
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-lim() { local t=$1; shift; timeout "$t" "$@"; echo "[rc=$? ${*:1:12}]" | cut -c1-200; }
+source "$(dirname "$0")/common.sh"
 JAX_PLATFORMS=cuda,cpu lim 240 python3 -m pytest -q -o addopts= -p no:cacheprovider -m gpu tests/test_sim_parity.py \
   -k fast_math 2>&1 | tail -n 3
 for fm in 0 1; do
