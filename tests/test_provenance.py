@@ -341,6 +341,9 @@ def test_collect_pass_reads_benchmarks_comparisons_and_nsight(tmp_path):
     assert "ncu" not in by[("new", 1)]  # Nsight profiled the B = 1,024 pass
     assert by[("fast", 1)]["bitwise_equal"] is False
     assert by[("fast", 1)]["command"] == "DMFD_WARP_FAST_MATH=1 python experiments/bench_sim.py"
+    with pytest.raises(SystemExit, match="no pass_"):  # a wrong folder leaves the results file alone
+        cp.main([str(tmp_path), "e7dec06", "missing", "--out", str(out)])
+    assert len(json.loads(out.read_text())) == 6
 
 
 def test_trajectory_comparison_is_bitwise(tmp_path):

@@ -75,6 +75,8 @@ def main(argv=None) -> None:
                 if other:
                     r["ncu"]["from"] = Path(other).name + " (an earlier run of the same commit on the same card)"
             records.append(r)
+    if not records:  # a wrong folder must not replace a results file with nothing
+        raise SystemExit(f"collect_pass: no pass_<variant>.json of {args.variants.split()} in {args.dir}")
     out = args.out or RESULTS / f"bench_pass_{gpu.replace(' ', '_')}.json"
     if args.append and out.exists():
         records = json.loads(out.read_text()) + records

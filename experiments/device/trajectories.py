@@ -65,6 +65,8 @@ def compare(a: Path, b: Path) -> bool:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) not in (2, 4) or (len(sys.argv) == 4) != (sys.argv[1] == "--compare"):
+        sys.exit(__doc__)
     if sys.argv[1] == "--compare":
         sys.exit(0 if compare(Path(sys.argv[2]), Path(sys.argv[3])) else 1)
     out = trajectories()
